@@ -16,9 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree  # only to measure the map's point spacing
 
-from threedeg.geometry import to_local
 from threedeg.lidar import LidarModel
-from threedeg.projection import RangeImageSpec, nearest_per_pixel, pixel_coordinates
+from threedeg.projection import RangeImageSpec, nearest_per_pixel, nearest_row
 
 
 @dataclass(frozen=True)
@@ -64,7 +63,11 @@ def map_point_spacing(points: np.ndarray, sample: int = 2000, seed: int = 0) -> 
 class CellIndex:
     """Points bucketed in cubic cells and sorted so that every cell is one contiguous slice: a ball query is
     a handful of slices and one vectorised distance test (no per-point Python objects, unlike a k-d tree's
-    index lists, which dominated the cost of cutting submaps)."""
+    index lists, which dominated the cost of cutting submaps).
+
+    The points are kept as three contiguous rows (x, y, z): numpy's reductions over the 3-wide axis of an
+    (N, 3) array and its boolean row masks are 5-15x slower than the same work on 1-D rows (measured,
+    numpy 2.4: sum(axis=1) 1.5 ms vs 0.09 ms per 100k points)."""
 
     def __init__(self, points: np.ndarray, cell_m: float):
         self.cell = float(cell_m)
@@ -74,18 +77,28 @@ class CellIndex:
         self.dims = keys.max(axis=0) + 1 if len(keys) else np.ones(3, np.int64)
         flat = (keys[:, 0] * self.dims[1] + keys[:, 1]) * self.dims[2] + keys[:, 2]
         order = np.argsort(flat, kind="stable")
-        self.points = np.ascontiguousarray(points[order])
-        self.cells, self.starts, counts = np.unique(flat[order], return_index=True, return_counts=True)
-        self.ends = self.starts + counts
+        self.xyz = np.ascontiguousarray(points[order].T)  # (3, N): rows x, y, z, cell by cell
+        flat = flat[order]
+        first = np.flatnonzero(np.diff(flat)) + 1 if len(flat) else np.zeros(0, np.int64)
+        self.starts = np.concatenate([[0], first]).astype(np.int64) if len(flat) else first
+        self.cells = flat[self.starts]
+        self.ends = np.append(self.starts[1:], len(flat)).astype(np.int64)
 
-    def ball(self, centre: np.ndarray, inner: float, outer: float) -> np.ndarray:
-        """Points with inner ≤ ‖p − centre‖ < outer."""
+    @property
+    def points(self) -> np.ndarray:
+        """(N, 3) view of the points, cell by cell."""
+        return self.xyz.T
+
+    def box(self, centre: np.ndarray, outer: float) -> np.ndarray:
+        """(3, M) points of every cell that meets the cube of half-width ``outer`` around ``centre``, in
+        storage order (a view when they are one slice)."""
+        empty = self.xyz[:, :0]
         if len(self.cells) == 0:
-            return self.points[:0]
+            return empty
         lo = np.maximum(np.floor((centre - outer) / self.cell).astype(np.int64) - self.lo, 0)
         hi = np.minimum(np.floor((centre + outer) / self.cell).astype(np.int64) - self.lo, self.dims - 1)
         if np.any(hi < lo):
-            return self.points[:0]
+            return empty
         ix, iy, iz = np.meshgrid(*(np.arange(a, b + 1) for a, b in zip(lo, hi)), indexing="ij")
         wanted = ((ix * self.dims[1] + iy) * self.dims[2] + iz).ravel()
         pos = np.searchsorted(self.cells, wanted)
@@ -93,10 +106,29 @@ class CellIndex:
         pos, wanted = pos[valid], wanted[valid]
         pos = pos[self.cells[pos] == wanted]
         if len(pos) == 0:
-            return self.points[:0]
-        chunk = np.concatenate([self.points[s:e] for s, e in zip(self.starts[pos], self.ends[pos])])
-        d2 = np.sum((chunk - centre.astype(np.float32)) ** 2, axis=1)
-        return chunk[(d2 >= inner * inner) & (d2 < outer * outer)]
+            return empty
+        # Neighbouring cells in storage order are one slice: copy runs, not cells.
+        brk = np.flatnonzero(np.diff(pos) != 1)
+        run_s = self.starts[pos[np.concatenate([[0], brk + 1])]]
+        run_e = self.ends[pos[np.append(brk, len(pos) - 1)]]
+        if len(run_s) == 1:
+            return self.xyz[:, run_s[0]:run_e[0]]
+        return np.concatenate([self.xyz[:, s:e] for s, e in zip(run_s.tolist(), run_e.tolist())], axis=1)
+
+    def shell(self, centre: np.ndarray, inner: float, outer: float):
+        """(dx, dy, dz) = p − centre (float32 rows) of the points with inner ≤ ‖p − centre‖ < outer."""
+        chunk = self.box(centre, outer)
+        c = np.asarray(centre).astype(np.float32)
+        dx, dy, dz = chunk[0] - c[0], chunk[1] - c[1], chunk[2] - c[2]
+        d2 = dx * dx + dy * dy + dz * dz
+        keep = np.flatnonzero((d2 >= inner * inner) & (d2 < outer * outer))
+        return dx[keep], dy[keep], dz[keep]
+
+    def ball(self, centre: np.ndarray, inner: float, outer: float) -> np.ndarray:
+        """Points with inner ≤ ‖p − centre‖ < outer, (M, 3) float32."""
+        dx, dy, dz = self.shell(centre, inner, outer)
+        c = np.asarray(centre).astype(np.float32)
+        return np.column_stack([dx + c[0], dy + c[1], dz + c[2]]) if len(dx) else self.points[:0].copy()
 
 
 class MapPartitioner:
@@ -128,35 +160,36 @@ class MapPartitioner:
 
     def submap(self, pose: np.ndarray) -> np.ndarray:
         """Visible map points around ``pose``, in the pose's local frame, float32 (M, 3)."""
-        centre = pose[:3, 3]
-        parts, voxels = [], []
+        T = np.asarray(pose).astype(np.float32)
+        R = T[:3, :3]
+        # Every step below is per point, so running it level by level and on ever smaller subsets gives the
+        # same numbers as running it on the whole crop (m_local = Rᵀ (m − t), DESIGN.md §1; float32 as
+        # geometry.to_local and projection.pixel_coordinates compute them).
+        levels = []
         for inner, outer, voxel, cells in self.levels:
-            chunk = cells.ball(centre, inner, outer)
-            parts.append(chunk)
-            voxels.append(np.full(len(chunk), voxel, dtype=np.float32))
-        local = to_local(pose.astype(np.float32), np.concatenate(parts) if parts else np.zeros((0, 3), np.float32))
+            dx, dy, dz = cells.shell(pose[:3, 3], inner, outer)
+            local = [(dx * R[0, k] + dy * R[1, k]) + dz * R[2, k] for k in range(3)]
+            levels.append((local, voxel))
         if not self.config.visibility:
+            local = np.column_stack([np.concatenate([lv[0][k] for lv in levels]) for k in range(3)]) \
+                if levels else np.zeros((0, 3), np.float32)
             r = np.linalg.norm(local, axis=1)
             keep = (r > self.lidar.range_min_m) & (r < min(self.lidar.range_max_m, self.config.radius_m))
             return local[keep]
-        voxel = np.concatenate(voxels) if voxels else np.zeros(0, np.float32)
-        # One pass does both occlusion and sampling: a point can stand for a beam only within a narrow band
-        # around the beam's elevation (so grazing floors are not sampled at the bottom of the footprint),
-        # widened to half the angle between neighbouring map points (so a wall has no gaps that would let
-        # what lies behind it through); the nearest such point per (beam, column) wins.
-        v, u, r, inside, pitch = pixel_coordinates(local, self.spec, return_pitch=True)
-        gap = np.abs(pitch - self.row_elevations[v])  # v is the nearest beam
-        with np.errstate(divide="ignore"):
-            spread = np.degrees(0.5 * voxel / np.maximum(r, 1e-3))
-        tol = np.clip(spread, self.config.band_deg, self.half_spacing_deg)
-        ok = np.nonzero(inside & (gap <= tol))[0]
-        src, shift = self._fill_near_gaps(local[ok], voxel[ok])
-        src = ok[src]
+        kept = [self._visible_candidates(x, y, z, voxel) for (x, y, z), voxel in levels]
+        if not kept:
+            return np.zeros((0, 3), np.float32)
+        x, y, z, r, v, u, voxel = (np.concatenate([k[i] for k in kept]) for i in range(7))
+        # One pass does both occlusion and sampling (see _visible_candidates); the nearest point per
+        # (beam, column) wins.
+        src, shift = self._fill_near_gaps(x, y, voxel)
         cols = self.spec.cols
         flat = v[src] * cols + (u[src] - shift) % cols
         _, win = nearest_per_pixel(flat, r[src], self.spec.rows * cols)
         win = np.sort(win)
-        out = local[src[win]]
+        pick = src[win]
+        out = np.empty((len(pick), 3), np.float32)
+        out[:, 0], out[:, 1], out[:, 2] = x[pick], y[pick], z[pick]
         turned = shift[win] != 0
         if turned.any():
             # A copy is its point turned about z by whole columns (+1 column = −360°/cols of yaw, see u).
@@ -166,21 +199,47 @@ class MapPartitioner:
             out[turned] = np.column_stack([c * p[:, 0] - s_ * p[:, 1], s_ * p[:, 0] + c * p[:, 1], p[:, 2]])
         return out
 
-    def _fill_near_gaps(self, local: np.ndarray, voxel: np.ndarray):
+    def _visible_candidates(self, x: np.ndarray, y: np.ndarray, z: np.ndarray, voxel: float):
+        """Points of one level that may stand for a beam: inside the image's range and FOV, and within a
+        narrow band around the elevation of the nearest beam (so grazing floors are not sampled at the
+        bottom of the footprint), widened to half the angle between neighbouring map points (so a wall has
+        no gaps that would let what lies behind it through).
+
+        Returns (x, y, z, r, v, u, voxel) of those points, in input order. The formulas are those of
+        projection.pixel_coordinates, step for step, so that every number is the same."""
+        spec = self.spec
+        r = np.sqrt(x * x + y * y + z * z)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            pitch = np.degrees(np.arcsin(np.clip(z / r, -1.0, 1.0)))
+            inside = (r > spec.range_min_m) & (r < spec.range_max_m)
+            inside &= (pitch >= spec.fov_down_deg) & (pitch <= spec.fov_up_deg)
+            v = nearest_row(pitch, spec.row_elevations_deg)
+            gap = np.abs(pitch - self.row_elevations[v])
+            half_voxel = 0.5 * np.full(1, voxel, dtype=np.float32)
+            spread = np.degrees(half_voxel / np.maximum(r, 1e-3))
+        tol = np.clip(spread, self.config.band_deg, self.half_spacing_deg)
+        ok = np.flatnonzero(inside & (gap <= tol))
+        x, y, z, r, v = x[ok], y[ok], z[ok], r[ok], v[ok]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            yaw = np.arctan2(y, x)
+        u = np.floor(0.5 * (1.0 - yaw / np.pi) * spec.cols).astype(np.int64) % spec.cols
+        return x, y, z, r, v, u, np.full(len(ok), voxel, dtype=np.float32)
+
+    def _fill_near_gaps(self, x: np.ndarray, y: np.ndarray, voxel: np.ndarray):
         """Near the sensor the map's points lie further apart in azimuth than a column is wide; let each such
         point also stand in the columns it covers, so that near walls have no holes.
 
         Returns (source index, column shift) per entry: every point with shift 0, plus its copies."""
         col = 2.0 * np.pi / self.spec.cols
-        r_xy = np.hypot(local[:, 0], local[:, 1])
+        r_xy = np.hypot(x, y)
         with np.errstate(divide="ignore"):
             # Neighbours lie voxel / r apart in azimuth, i.e. s columns: each point must also cover
             # ⌈(s − 1) / 2⌉ columns on either side so that no column between them stays empty.
             reach = np.ceil((voxel / np.maximum(r_xy, 1e-3) / col - 1.0) / 2.0).astype(np.int64)
         reach = np.clip(reach, 0, 8)
-        src = [np.arange(len(local))]
-        shift = [np.zeros(len(local), dtype=np.int64)]
-        near = np.nonzero(reach > 0)[0]
+        src = [np.arange(len(x))]
+        shift = [np.zeros(len(x), dtype=np.int64)]
+        near = np.flatnonzero(reach > 0)
         for j in range(1, int(reach.max(initial=0)) + 1):
             idx = near[reach[near] >= j]
             for sign in (-1, 1):
