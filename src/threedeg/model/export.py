@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
+from torch.nn import functional as F
 
 from threedeg.errors import InputError
 from threedeg.io.atomic import replace_dir
@@ -35,6 +36,71 @@ class _Descriptor(torch.nn.Module):
 
     def forward(self, image):
         return self.net(image)
+
+
+class _EquivariantDescriptor(torch.nn.Module):
+    """The 3deg-eq descriptor as exported: the same function as DescriptorNet.forward (checked against it on
+    every export, ≤ ONNX_TOLERANCE), written in the ops onnxruntime runs fastest on one CPU thread.
+
+    Rewrites, each measured with onnxruntime profiling on the shipped model (16 × 360, 1 thread; the
+    descriptor went 1.5 → 0.9 ms, benchmarks/bench_learning.py):
+    - Circular padding once, on the input image, instead of Slice + Concat + Pad before every conv. Every layer
+      is column-equivariant with no column stride, so padding the input by Σ k//2 columns and running the convs
+      with no column padding gives the same 360 output columns (bit-identical in practice). Zero padding of rows
+      becomes the Conv's own `pads`, so the conv stack stays in onnxruntime's blocked NCHWc layout throughout
+      instead of being reordered around a copy before each conv.
+    - GeM's x^p as exp(p · log x): onnxruntime's Pow with a non-integer exponent is scalar std::pow
+      (570 µs of the 1.5 ms), its Exp is vectorised (MLAS) and Log costs about a quarter of that Pow.
+    - The azimuthal DFT as one matmul with [cos | sin] side by side instead of two.
+    - Static reshapes (no Shape/Gather/Concat chains for the batch dimension).
+    """
+
+    def __init__(self, net):
+        super().__init__()
+        self.net = net
+        convs = net.convs.convs
+        self.circular = net.cfg.padding == "circular"
+        self.margin = sum(c.kernel_size[1] // 2 for c in convs) if self.circular else 0
+        self.features = net.cfg.fc_hidden
+        with torch.no_grad():  # the conv stack's output shape, as constants (no Shape/Gather ops in the graph)
+            _, c, h, _ = net.convs(torch.zeros(1, 2, net.rows, net.cols)).shape
+        self.conv_features = int(c * h)
+        self.spectrum = net.cfg.q_pool == "gem+spectrum"
+        if self.spectrum:
+            self.register_buffer("dft", torch.cat([net.dft_cos, net.dft_sin], dim=1), persistent=False)
+
+    @staticmethod
+    def supports(net) -> bool:
+        """Whether the rewrite applies: no column stride anywhere (what makes one input margin exact)."""
+        return net.cfg.equivariant and all(c.stride[1] == 1 and c.kernel_size[1] % 2 == 1
+                                           for c in net.convs.convs)
+
+    def forward(self, image):
+        net, m = self.net, self.margin
+        if m:
+            image = torch.cat([image[..., -m:], image, image[..., :m]], dim=-1)
+        x = net.encode(image)
+        for conv, pool in zip(net.convs.convs, net.cfg.pools):
+            kh, kw = conv.kernel_size
+            pad_cols = 0 if self.circular else kw // 2
+            x = F.relu(F.conv2d(x, conv.weight, conv.bias, stride=conv.stride, padding=(kh // 2, pad_cols)))
+            if pool[0] > 1 or pool[1] > 1:
+                x = F.max_pool2d(x, kernel_size=tuple(pool), stride=tuple(pool), ceil_mode=True)
+        cols = F.relu(net.column_fc(x.reshape(-1, self.conv_features, net.cols)))  # (B, hidden, W)
+        p = torch.clamp(net.gem_p, min=1.0)
+        powered = torch.exp(torch.log(torch.clamp(cols, min=1e-6)) * p)
+        pooled = torch.exp(torch.log(torch.mean(powered, dim=-1)) / p)
+        if self.spectrum:
+            z = cols @ self.dft  # (B, hidden, 2F): real parts, then imaginary parts
+            freqs = net.cfg.spectrum_freqs
+            z = (z * z).reshape(-1, self.features, 2, freqs)
+            mag = torch.sqrt(z[:, :, 0] + z[:, :, 1] + 1e-12)
+            pooled = torch.cat([pooled, mag.reshape(-1, self.features * freqs)], dim=1)
+        q = net.q_fc(pooled)
+        q = q / torch.clamp(torch.sqrt(torch.sum(q * q, dim=-1, keepdim=True)), min=1e-12)  # F.normalize's eps
+        wf = net.w_fc(cols)
+        wf = wf / (torch.sqrt(torch.sum(wf * wf, dim=(1, 2), keepdim=True)) + 1e-8)
+        return q, wf
 
 
 def _random_images(spec: RangeImageSpec, n: int, seed: int = 0) -> torch.Tensor:
@@ -66,13 +132,15 @@ def _export_onnx(model: ThreeDEG, spec: RangeImageSpec, folder: Path, ort) -> di
     model = model.eval().cpu()
     diffs = {}
     imgs = _random_images(spec, 3)
-    desc = _Descriptor(model.descriptor)
+    reference = _Descriptor(model.descriptor)
+    desc = (_EquivariantDescriptor(model.descriptor) if _EquivariantDescriptor.supports(model.descriptor)
+            else reference)
     path = folder / "descriptor.onnx"
     torch.onnx.export(desc, (imgs,), str(path), input_names=["image"], output_names=["q", "w"],
                       dynamic_axes={"image": {0: "batch"}, "q": {0: "batch"}, "w": {0: "batch"}},
                       opset_version=OPSET, dynamo=False)
     with torch.no_grad():
-        q, w = desc(imgs)
+        q, w = reference(imgs)  # the graph is checked against the training network, not the rewrite
     diffs["descriptor.onnx"] = _check(ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]),
                                       {"image": imgs}, [q.numpy(), w.numpy()], path.name)
     if model.yaw_head is not None:
@@ -158,3 +226,65 @@ def load_model_folder(folder: Path) -> tuple[ThreeDEG, ModelConfig, dict]:
     if unexpected or any(not k.startswith("classifier.") for k in missing):
         raise InputError(f"{folder / 'weights.safetensors'}: weights do not fit the network in config.json")
     return model, mcfg, cfg
+
+
+def reexport_descriptor(src: Path, out: Path) -> dict:
+    """Copy model folder `src` to `out` with descriptor.onnx exported again from its weights.safetensors (same
+    network, same weights: for a faster graph of an already trained model). Every other file (classifier.onnx,
+    yaw_head.onnx, the card) is copied as it is; config.json gets the new hashes and the new ONNX-vs-PyTorch
+    difference. `out` is replaced atomically. Returns the new config.json content."""
+    import onnxruntime as ort
+
+    src, out = Path(src), Path(out)
+    model, mcfg, cfg = load_model_folder(src)
+    model = model.eval().cpu()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        for f in src.iterdir():
+            if f.is_file() and f.name in cfg["files"] and f.name != "descriptor.onnx":
+                shutil.copy2(f, tmp / f.name)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            net = model.descriptor
+            desc = _EquivariantDescriptor(net) if _EquivariantDescriptor.supports(net) else _Descriptor(net)
+            imgs = _random_images(mcfg.spec, 3)
+            path = tmp / "descriptor.onnx"
+            torch.onnx.export(desc, (imgs,), str(path), input_names=["image"], output_names=["q", "w"],
+                              dynamic_axes={"image": {0: "batch"}, "q": {0: "batch"}, "w": {0: "batch"}},
+                              opset_version=OPSET, dynamo=False)
+            with torch.no_grad():
+                q, w = net(imgs)
+            diff = _check(ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]),
+                          {"image": imgs}, [q.numpy(), w.numpy()], path.name)
+        config = {k: v for k, v in cfg.items() if k != "files"}
+        config["onnx_max_abs_diff"] = {**cfg.get("onnx_max_abs_diff", {}), "descriptor.onnx": diff}
+        config = write_manifest(tmp, config)
+        replace_dir(tmp, out)
+        return config
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def main(argv=None) -> int:
+    """python -m threedeg.model.export reexport SRC OUT: SRC's model with descriptor.onnx exported again."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    re_ = sub.add_parser("reexport", help="copy a model folder, exporting descriptor.onnx again from its weights")
+    re_.add_argument("src", type=Path)
+    re_.add_argument("out", type=Path)
+    a = ap.parse_args(argv)
+    try:
+        config = reexport_descriptor(a.src, a.out)
+    except InputError as exc:
+        print(f"error: {exc}")
+        return 2
+    print(f"{a.out}: descriptor.onnx max |ONNX − PyTorch| {config['onnx_max_abs_diff']['descriptor.onnx']:.2e}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
