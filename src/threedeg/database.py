@@ -23,6 +23,8 @@ import json
 import shutil
 import tempfile
 import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -48,7 +50,9 @@ _ARRAYS = ("poses", "place_ids", "q", "w", "classes", "map_points", "floor_heigh
 class DatabaseConfig:
     partition: PartitionConfig = field(default_factory=PartitionConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
-    batch_size: int = 64  # images per onnxruntime call while building
+    # Images per onnxruntime call while building: 16 holds ~50 MB of activations (64: ~200 MB) and costs no
+    # more per image (1.6 vs 1.9 ms of CPU, one thread, measured).
+    batch_size: int = 16
     spacing_m: float = 0.0  # keep trajectory poses at least this far apart (0: all)
     # The model's image must cover at least this share of the scan LiDAR's vertical FOV, else refuse.
     min_fov_overlap: float = 0.5
@@ -104,10 +108,13 @@ def floor_height(points_local: np.ndarray, radius_m: float = 10.0) -> float:
     the drift at one height and a drone may query it at another; matching the two heights moves the seed
     up or down by the difference before registration."""
     p = np.asarray(points_local)
-    below = p[(p[:, 2] < -0.2) & (p[:, 0] ** 2 + p[:, 1] ** 2 < radius_m ** 2)]
-    if len(below) < 30:
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    # Select the z column alone: a boolean index of the (N, 3) rows costs twice the rest (measured 0.30 → 0.16 ms
+    # on a 27k-point scan); same points, same value.
+    z_below = z[(z < -0.2) & (x * x + y * y < radius_m ** 2)]
+    if len(z_below) < 30:
         return float("nan")
-    return float(-np.percentile(below[:, 2], 5))
+    return float(-np.percentile(z_below, 5))
 
 
 def load_model(path: str | Path | None):
@@ -188,7 +195,9 @@ class PlaceDatabase:
         lidar = model.lidar if lidar is None else resolve_lidar(lidar)
         check_fov(lidar, model, config.min_fov_overlap)
         pts = np.asarray(map_points, dtype=np.float32)[:, :3]
-        pts = pts[np.isfinite(pts).all(axis=1)]
+        finite = np.isfinite(pts[:, 0]) & np.isfinite(pts[:, 1]) & np.isfinite(pts[:, 2])
+        if not finite.all():
+            pts = pts[finite]
         if len(pts) == 0:
             raise InputError("the map has no valid points")
         if len(trajectory) == 0:
@@ -196,23 +205,45 @@ class PlaceDatabase:
         keep = select_places(trajectory.positions, config.spacing_m)
         poses = np.ascontiguousarray(trajectory.poses[keep], dtype=np.float64)
         partitioner = MapPartitioner(pts, lidar, config.partition)
+
+        def place(pose: np.ndarray):
+            submap = partitioner.submap(pose)
+            return model.image(submap), floor_height(submap)
+
+        def registration_map() -> np.ndarray:
+            # The registration map is stored thinned; covariances and the tree are rebuilt from it on load.
+            return np.ascontiguousarray(small_gicp.voxelgrid_sampling(
+                pts.astype(np.float64), config.refine.map_voxel_m, 1).points()[:, :3], dtype=np.float32)
+
         qs, ws, cls_probs, heights = [], [], [], []
-        for start in range(0, len(poses), config.batch_size):
-            batch = poses[start:start + config.batch_size]
-            submaps = partitioner.submaps(batch)
-            heights.extend(floor_height(sm) for sm in submaps)
-            images = np.stack([model.image(s) for s in submaps]).astype(np.float32)
-            desc = model.describe(images)
-            qs.append(np.asarray(desc.q, np.float32))
-            ws.append(np.asarray(desc.w, np.float32))
-            if desc.class_probs is not None:
-                cls_probs.append(np.asarray(desc.class_probs, np.float32))
-            if progress is not None:
-                progress(min(start + config.batch_size, len(poses)), len(poses))
-        t_describe = time.perf_counter()
-        # The registration map is stored thinned; covariances and the tree are rebuilt from it on load.
-        map_ds = np.ascontiguousarray(small_gicp.voxelgrid_sampling(
-            pts.astype(np.float64), config.refine.map_voxel_m, 1).points()[:, :3], dtype=np.float32)
+        n, batch = len(poses), max(1, config.batch_size)
+        # Worker threads cut submaps (numpy lets go of the GIL inside its loops) while this thread describes
+        # the batch before (onnxruntime runs without the GIL): both cores stay busy through the whole build.
+        # At most a few batches are cut ahead, so the images waiting for the network stay few.
+        pool = ThreadPoolExecutor(max(1, config.partition.workers))
+        try:
+            pending: deque = deque()
+            submitted = 0
+            map_ds = None
+            for start in range(0, n, batch):
+                while submitted < n and submitted < start + 3 * batch:
+                    pending.append(pool.submit(place, poses[submitted]))
+                    submitted += 1
+                if submitted == n and map_ds is None:
+                    map_ds = pool.submit(registration_map)  # behind the places: it overlaps the last describe
+                done = [pending.popleft().result() for _ in range(min(batch, n - start))]
+                heights.extend(h for _, h in done)
+                desc = model.describe(np.stack([im for im, _ in done]).astype(np.float32))
+                qs.append(np.asarray(desc.q, np.float32))
+                ws.append(np.asarray(desc.w, np.float32))
+                if desc.class_probs is not None:
+                    cls_probs.append(np.asarray(desc.class_probs, np.float32))
+                if progress is not None:
+                    progress(start + len(done), n)
+            t_describe = time.perf_counter()
+            map_ds = map_ds.result()
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
         folder = model_folder(model)
         meta = {
             "places": len(poses),

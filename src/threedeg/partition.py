@@ -41,12 +41,35 @@ def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
     """One point (the first) per voxel; cheap and deterministic."""
     if voxel_m <= 0 or len(points) == 0:
         return points
-    keys = np.floor(points / voxel_m).astype(np.int64)
-    keys -= keys.min(axis=0)
-    dims = keys.max(axis=0) + 1
-    flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
-    _, first = np.unique(flat, return_index=True)
-    return points[np.sort(first)]
+    return points.take(_first_per_voxel(points[:, 0], points[:, 1], points[:, 2], voxel_m), axis=0)
+
+
+def _first_per_voxel(x: np.ndarray, y: np.ndarray, z: np.ndarray, voxel_m: float) -> np.ndarray:
+    """Ascending indices of the first point in each voxel of size ``voxel_m``. Works on coordinate rows: the
+    min/max over the 3-wide axis of an (N, 3) key array cost 14 ms each for 785k points, on rows 0.7 ms."""
+    kx, ky, kz = (np.floor(a / voxel_m).astype(np.int64) for a in (x, y, z))
+    for k in (kx, ky, kz):
+        k -= k.min()
+    dims = [int(k.max()) + 1 for k in (kx, ky, kz)]
+    flat = (kx * dims[1] + ky) * dims[2] + kz
+    order = np.argsort(flat, kind="stable")  # stable: the first point of a voxel comes first in its run
+    flat = flat.take(order)
+    first = order.take(np.concatenate([[0], np.flatnonzero(flat[1:] != flat[:-1]) + 1]))
+    return np.sort(first)
+
+
+def _nested(coarse_m: float, fine_m: float) -> bool:
+    """True when every voxel of size ``coarse_m`` is a union of voxels of size ``fine_m`` in float32
+    arithmetic: the ratio is an exact power of two (0.08 → 0.16 → 0.32). Then thinning the finer level's
+    output gives what thinning the whole map gives: x / (2^k v) rounds to (x / v) / 2^k, floor(q / 2^k) =
+    floor(floor(q) / 2^k), and the first point of a coarse voxel is the first of its own fine voxel, so it
+    survives the finer level and still comes first among the survivors."""
+    if not (coarse_m > 0 and fine_m > 0):
+        return False
+    c, f = np.float32(coarse_m), np.float32(fine_m)
+    ratio = float(c) / float(f)
+    k = round(np.log2(ratio)) if ratio >= 1 else -1
+    return k >= 0 and float(c) == float(f) * 2.0 ** k
 
 
 def map_point_spacing(points: np.ndarray, sample: int = 2000, seed: int = 0) -> float:
@@ -56,7 +79,9 @@ def map_point_spacing(points: np.ndarray, sample: int = 2000, seed: int = 0) -> 
         return 0.0
     rng = np.random.default_rng(seed)
     probe = points[rng.choice(len(points), min(sample, len(points)), replace=False)]
-    d, _ = cKDTree(points).query(probe, k=5)
+    # An unbalanced, uncompacted tree builds 2.7x faster (102 vs 276 ms for 785k points) and answers the same:
+    # a nearest-neighbour distance does not depend on how the space was split.
+    d, _ = cKDTree(points, balanced_tree=False, compact_nodes=False).query(probe, k=5)
     return float(np.median(d[:, 4]))
 
 
@@ -69,20 +94,24 @@ class CellIndex:
     (N, 3) array and its boolean row masks are 5-15x slower than the same work on 1-D rows (measured,
     numpy 2.4: sum(axis=1) 1.5 ms vs 0.09 ms per 100k points)."""
 
-    def __init__(self, points: np.ndarray, cell_m: float):
+    def __init__(self, points: np.ndarray, cell_m: float, rows: bool = False):
+        """``points`` (N, 3), or (3, N) coordinate rows with ``rows=True``."""
+        xyz = np.asarray(points) if rows else np.asarray(points).T
         self.cell = float(cell_m)
-        keys = np.floor(points / self.cell).astype(np.int64)
-        self.lo = keys.min(axis=0) if len(keys) else np.zeros(3, np.int64)
-        keys -= self.lo
-        self.dims = keys.max(axis=0) + 1 if len(keys) else np.ones(3, np.int64)
-        flat = (keys[:, 0] * self.dims[1] + keys[:, 1]) * self.dims[2] + keys[:, 2]
+        n = xyz.shape[1]
+        keys = [np.floor(a / self.cell).astype(np.int64) for a in xyz[:3]]
+        self.lo = np.array([k.min() for k in keys]) if n else np.zeros(3, np.int64)
+        for k, lo in zip(keys, self.lo):
+            k -= lo
+        self.dims = np.array([k.max() + 1 for k in keys]) if n else np.ones(3, np.int64)
+        flat = (keys[0] * self.dims[1] + keys[1]) * self.dims[2] + keys[2]
         order = np.argsort(flat, kind="stable")
-        self.xyz = np.ascontiguousarray(points[order].T)  # (3, N): rows x, y, z, cell by cell
-        flat = flat[order]
-        first = np.flatnonzero(np.diff(flat)) + 1 if len(flat) else np.zeros(0, np.int64)
-        self.starts = np.concatenate([[0], first]).astype(np.int64) if len(flat) else first
+        self.xyz = np.ascontiguousarray(xyz[:3].take(order, axis=1))  # (3, N): rows x, y, z, cell by cell
+        flat = flat.take(order)
+        first = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+        self.starts = np.concatenate([[0], first]).astype(np.int64) if n else first.astype(np.int64)
         self.cells = flat[self.starts]
-        self.ends = np.append(self.starts[1:], len(flat)).astype(np.int64)
+        self.ends = np.append(self.starts[1:], n).astype(np.int64)
 
     @property
     def points(self) -> np.ndarray:
@@ -138,17 +167,23 @@ class MapPartitioner:
         self.config = config
         self.lidar = lidar
         pts = np.asarray(map_points, dtype=np.float32)[:, :3]
-        native = map_point_spacing(pts)
-        self.levels = []  # (inner radius, outer radius, voxel size, cell index)
-        inner = 0.0
-        for outer, voxel in config.levels:
-            outer = min(outer, config.radius_m)
-            if outer <= inner:
-                break
-            level_pts = voxel_downsample(pts, voxel)
-            # A level is never denser than the map itself: the gap filling below needs the real spacing.
-            self.levels.append((inner, outer, max(voxel, native), CellIndex(level_pts, max(1.0, outer / 2))))
-            inner = outer
+        rows = np.ascontiguousarray(pts.T)
+        with ThreadPoolExecutor(1) as ex:
+            # The k-d tree of the spacing measure is built without the GIL: it runs beside the thinning.
+            spacing = ex.submit(map_point_spacing, pts)
+            built = []  # (inner, outer, cell index)
+            inner, prev = 0.0, None  # prev: (voxel, rows) of the level thinned last
+            for outer, voxel in config.levels:
+                outer = min(outer, config.radius_m)
+                if outer <= inner:
+                    break
+                source = prev[1] if prev is not None and _nested(voxel, prev[0]) else rows
+                level = source if voxel <= 0 else source.take(_first_per_voxel(*source, voxel), axis=1)
+                built.append((inner, outer, voxel, CellIndex(level, max(1.0, outer / 2), rows=True)))
+                inner, prev = outer, (voxel, level)
+            native = spacing.result()
+        # A level is never denser than the map itself: the gap filling below needs the real spacing.
+        self.levels = [(inner, outer, max(voxel, native), cells) for inner, outer, voxel, cells in built]
         self.spec = RangeImageSpec.beams(lidar, config.visibility_cols)
         self.spec = RangeImageSpec(self.spec.rows, self.spec.cols, self.spec.fov_down_deg, self.spec.fov_up_deg,
                                    lidar.range_min_m, min(lidar.range_max_m, config.radius_m),
