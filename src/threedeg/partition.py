@@ -144,20 +144,22 @@ class CellIndex:
             return self.xyz[:, run_s[0]:run_e[0]]
         return np.concatenate([self.xyz[:, s:e] for s, e in zip(run_s.tolist(), run_e.tolist())], axis=1)
 
-    def shell(self, centre: np.ndarray, inner: float, outer: float):
-        """(dx, dy, dz) = p − centre (float32 rows) of the points with inner ≤ ‖p − centre‖ < outer."""
+    def _crop(self, centre: np.ndarray, inner: float, outer: float):
         chunk = self.box(centre, outer)
         c = np.asarray(centre).astype(np.float32)
         dx, dy, dz = chunk[0] - c[0], chunk[1] - c[1], chunk[2] - c[2]
         d2 = dx * dx + dy * dy + dz * dz
-        keep = np.flatnonzero((d2 >= inner * inner) & (d2 < outer * outer))
-        return dx[keep], dy[keep], dz[keep]
+        return chunk, (dx, dy, dz), np.flatnonzero((d2 >= inner * inner) & (d2 < outer * outer))
+
+    def shell(self, centre: np.ndarray, inner: float, outer: float):
+        """(dx, dy, dz) = p − centre (float32 rows) of the points with inner ≤ ‖p − centre‖ < outer."""
+        _, d, keep = self._crop(centre, inner, outer)
+        return tuple(a.take(keep) for a in d)
 
     def ball(self, centre: np.ndarray, inner: float, outer: float) -> np.ndarray:
         """Points with inner ≤ ‖p − centre‖ < outer, (M, 3) float32."""
-        dx, dy, dz = self.shell(centre, inner, outer)
-        c = np.asarray(centre).astype(np.float32)
-        return np.column_stack([dx + c[0], dy + c[1], dz + c[2]]) if len(dx) else self.points[:0].copy()
+        chunk, _, keep = self._crop(centre, inner, outer)
+        return np.ascontiguousarray(chunk.take(keep, axis=1).T)
 
 
 class MapPartitioner:
