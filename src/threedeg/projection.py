@@ -17,6 +17,7 @@ nearest the point's, which is the plain 16 × W image of a VLP-16 and handles no
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -86,39 +87,90 @@ def pixel_coordinates(points: np.ndarray, spec: RangeImageSpec, return_pitch: bo
 
     With ``return_pitch`` also each point's elevation in degrees (callers that need it save recomputing).
     """
+    # x, y, z as contiguous rows (one transposing copy): numpy's SIMD loops then run on every step below, with
+    # the same results as on strided columns (checked bit for bit in tests/test_projection_speed.py).
+    # Each step writes into its own buffer in place; the operations and their order are those of the formulas.
     p = np.asarray(points)[:, :3]
-    x, y, z = p[:, 0], p[:, 1], p[:, 2]
-    r = np.sqrt(x * x + y * y + z * z)
+    if p.dtype.kind != "f":
+        p = p.astype(np.float64)  # integer coordinates: the float64 the formulas would promote them to
+    x, y, z = np.ascontiguousarray(p.T)
+    r = x * x
+    r += y * y
+    r += z * z
+    np.sqrt(r, out=r)
     finite = np.isfinite(r)
-    if not finite.all():  # NaN/inf points get pixel 0 here and are masked out below
+    all_finite = bool(finite.all())
+    if not all_finite:  # NaN/inf points get pixel 0 here and are masked out below
         x, y, z, r = (np.where(finite, a, 1.0) for a in (x, y, z, r))
     with np.errstate(invalid="ignore", divide="ignore"):
         yaw = np.arctan2(y, x)
-        pitch_deg = np.degrees(np.arcsin(np.clip(z / r, -1.0, 1.0)))
-    u = np.floor(0.5 * (1.0 - yaw / np.pi) * spec.cols).astype(np.int64) % spec.cols
+        pitch_deg = np.divide(z, r)
+        np.clip(pitch_deg, -1.0, 1.0, out=pitch_deg)
+        np.arcsin(pitch_deg, out=pitch_deg)
+        _degrees(pitch_deg)
+    # u = ⌊½ (1 − yaw/π) · W⌋ mod W. The floor lies in [0, W) for all but yaw = −π (and any atan2 an ulp
+    # beyond ±π), so the integer modulo (a division per point) runs only when a column falls outside.
+    t = np.divide(yaw, np.pi, out=yaw)
+    np.subtract(1.0, t, out=t)
+    np.multiply(0.5, t, out=t)
+    np.multiply(t, spec.cols, out=t)
+    np.floor(t, out=t)
+    u = t.astype(np.int64)
+    if len(u) and (t.min() < 0 or t.max() >= spec.cols):
+        np.remainder(u, spec.cols, out=u)
     if spec.row_elevations_deg:
-        v = nearest_row(pitch_deg, spec.row_elevations_deg)
+        v = nearest_row(pitch_deg, spec.row_elevations_deg)  # within [0, len(rows) − 1]
+        if len(spec.row_elevations_deg) > spec.rows:
+            np.clip(v, 0, spec.rows - 1, out=v)
     else:
         fov = spec.fov_up_deg - spec.fov_down_deg
         v = np.floor((1.0 - (pitch_deg - spec.fov_down_deg) / fov) * spec.rows).astype(np.int64)
-    inside = (r > spec.range_min_m) & (r < spec.range_max_m) & finite
-    inside &= (pitch_deg >= spec.fov_down_deg) & (pitch_deg <= spec.fov_up_deg)
-    v = np.clip(v, 0, spec.rows - 1)
+        np.clip(v, 0, spec.rows - 1, out=v)
+    inside = r > spec.range_min_m
+    inside &= r < spec.range_max_m
+    if not all_finite:
+        inside &= finite
+    inside &= pitch_deg >= spec.fov_down_deg
+    inside &= pitch_deg <= spec.fov_up_deg
     if return_pitch:
         return v, u, r, inside, pitch_deg
     return v, u, r, inside
 
 
+def _degrees(a: np.ndarray) -> None:
+    """np.degrees in place, as the single multiply by 180/π (rounded in a's precision) that numpy's own loop
+    does, but vectorised (numpy's degrees loop is scalar: 65 vs 3 µs for 27k float32; bit-identical,
+    tests/test_projection_speed.py)."""
+    if a.dtype in (np.float32, np.float64):
+        np.multiply(a, a.dtype.type(180) / a.dtype.type(np.pi), out=a)
+    else:
+        np.degrees(a, out=a)
+
+
+@lru_cache(maxsize=64)
+def _row_grid(row_elevations_deg: tuple) -> tuple[np.ndarray, float | None]:
+    """The elevations as an array and, when evenly spaced, the step (the test is the same for every scan of a
+    sensor, so it is done once per set of rows)."""
+    elev = np.asarray(row_elevations_deg, dtype=float)
+    elev.setflags(write=False)
+    if len(elev) < 2:
+        return elev, None
+    steps = -np.diff(elev)
+    return elev, (steps[0] if np.allclose(steps, steps[0], rtol=0, atol=1e-6) else None)
+
+
 def nearest_row(pitch_deg: np.ndarray, row_elevations_deg) -> np.ndarray:
     """Index of the row (beam) whose elevation is nearest each pitch; rows are listed top to bottom."""
-    elev = np.asarray(row_elevations_deg, dtype=float)
+    elev, step = _row_grid(tuple(float(e) for e in row_elevations_deg))
     if len(elev) == 1:
         return np.zeros(len(pitch_deg), dtype=np.int64)
-    steps = -np.diff(elev)
-    if np.allclose(steps, steps[0], rtol=0, atol=1e-6):
+    if step is not None:
         # Evenly spaced beams (most sensors): arithmetic instead of a binary search.
-        v = np.rint((elev[0] - pitch_deg) / steps[0]).astype(np.int64)
-        return np.clip(v, 0, len(elev) - 1)
+        t = np.subtract(elev[0], pitch_deg)
+        t /= step
+        np.rint(t, out=t)
+        v = t.astype(np.int64)
+        return np.clip(v, 0, len(elev) - 1, out=v)
     asc = elev[::-1]
     j = np.clip(np.searchsorted(asc, pitch_deg), 1, len(asc) - 1)
     nearer_low = (pitch_deg - asc[j - 1]) < (asc[j] - pitch_deg)
@@ -137,10 +189,16 @@ def nearest_per_pixel(flat_index: np.ndarray, ranges: np.ndarray, n_pixels: int)
     # Same dtype on both sides: a mixed-dtype ufunc.at takes numpy's slow path (30x, measured).
     best = np.full(n_pixels, np.inf, dtype=ranges.dtype)
     np.minimum.at(best, flat_index, ranges)
-    candidates = np.nonzero(ranges == best[flat_index])[0]
+    candidates = np.flatnonzero(ranges == best[flat_index])
     owner = np.full(n_pixels, len(flat_index), dtype=np.int64)
-    np.minimum.at(owner, flat_index[candidates], candidates)
-    pixels = np.nonzero(owner < len(flat_index))[0]
+    at_candidates = flat_index[candidates]
+    # Usually each pixel has one candidate and a plain scatter is exact; a tie shows as a candidate that did not
+    # land, and then the scatter-min picks the first of the tied points.
+    owner[at_candidates] = candidates
+    if not np.array_equal(owner[at_candidates], candidates):
+        owner.fill(len(flat_index))
+        np.minimum.at(owner, at_candidates, candidates)
+    pixels = np.flatnonzero(owner < len(flat_index))
     return pixels, owner[pixels]
 
 
@@ -150,16 +208,23 @@ def project(points: np.ndarray, spec: RangeImageSpec, return_index: bool = False
     With ``return_index`` also an int64 image of the winning point's index (−1 where empty).
     """
     v, u, r, inside = pixel_coordinates(points, spec)
-    idx_in = np.nonzero(inside)[0]
-    flat = v[idx_in] * spec.cols + u[idx_in]
-    pixels, winners = nearest_per_pixel(flat, r[idx_in], spec.rows * spec.cols)
+    flat = v
+    flat *= spec.cols
+    flat += u
+    if inside.all():  # the usual scan: no selection to copy
+        pixels, winners = nearest_per_pixel(flat, r, spec.rows * spec.cols)
+        idx_winners = winners
+    else:
+        idx_in = np.flatnonzero(inside)
+        pixels, winners = nearest_per_pixel(flat[idx_in], r[idx_in], spec.rows * spec.cols)
+        idx_winners = idx_in[winners]
     image = np.full(spec.rows * spec.cols, EMPTY, dtype=np.float32)
-    image[pixels] = r[idx_in[winners]]
+    image[pixels] = r[idx_winners]
     image = image.reshape(spec.shape)
     if not return_index:
         return image
     index = np.full(spec.rows * spec.cols, -1, dtype=np.int64)
-    index[pixels] = idx_in[winners]
+    index[pixels] = idx_winners
     return image, index.reshape(spec.shape)
 
 
