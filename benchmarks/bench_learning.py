@@ -7,7 +7,8 @@ MODELS holds one model folder per variant (MODELS/oreos, MODELS/3deg, MODELS/3de
 `python -m threedeg.train.recipe train DATA MODELS/<variant> --variant <variant>`; oreos is 3deg's stage 1).
 Every figure comes from the exported ONNX models through threedeg.model.runtime (what the engine runs):
 recall@1/5/25 (3 m), yaw MAE/STD before refinement (on the true nearest place; and on top-1 hits),
-classifier macro recall, descriptor latency (one scan, 1 thread), model size and training time per epoch.
+classifier macro recall, descriptor latency (one scan, 1 thread, the variants taking turns), model size and
+training time per epoch.
 Queries are scored twice: as recorded by the simulator, and turned by a random yaw (seeded).
 With --refine, also the success rate after refinement (< 0.5 m, < 5°) through threedeg.relocalize.
 """
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -30,15 +32,25 @@ PAPER = {"yaw_mae_deg": "14.7–17.4", "classifier_recall": "0.89–0.92"}
 VARIANTS = ("oreos", "3deg", "3deg-eq")
 
 
-def latency_ms(model: DescriptorModel, image: np.ndarray, repeats: int = 200) -> float:
-    model.set_threads(1)
-    model.describe(image[None])
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        model.describe(image[None])
-        times.append(time.perf_counter() - t0)
-    return 1000.0 * float(np.median(times))
+def latency_ms(models: dict[str, DescriptorModel], image: np.ndarray, rounds: int = 9,
+               repeats: int = 100) -> dict[str, float]:
+    """describe() of one image (descriptor + classifier), 1 thread, per variant: the median over `rounds` of
+    each round's median of `repeats` calls. The variants take turns round by round, so that load from other
+    processes on a shared machine falls on all of them alike instead of on whichever ran during a burst."""
+    for m in models.values():
+        m.set_threads(1)
+    per_round: dict[str, list[float]] = {v: [] for v in models}
+    for _ in range(rounds):
+        for v, m in models.items():
+            for _ in range(10):  # warm caches after the other variants' turn
+                m.describe(image[None])
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                m.describe(image[None])
+                times.append(time.perf_counter() - t0)
+            per_round[v].append(1000.0 * float(np.median(times)))
+    return {v: float(np.median(t)) for v, t in per_round.items()}
 
 
 def evaluate_variant(model: DescriptorModel, seqs, rolled: bool, seed: int = 1234) -> dict:
@@ -108,17 +120,23 @@ def main(argv=None) -> int:
         raise SystemExit(f"need model folders under {a.models} and validation worlds under {a.data}")
     cache = a.cache or (a.data / ".cache")
     results = {}
+    latency_image = None
     for v, m in models.items():
         seqs = [load_sequence_images(d, m.spec, cache) for d in val_dirs]
         hist = m.config.get("training", {}).get("history", [])
+        if latency_image is None:
+            latency_image = seqs[0].scan_images[0]
         r = {"recorded": evaluate_variant(m, seqs, rolled=False), "random_yaw": evaluate_variant(m, seqs, True),
-             "latency_ms": latency_ms(m, seqs[0].scan_images[0]),
              "size_mb": sum(p.stat().st_size for p in m.folder.iterdir() if p.is_file()) / 1e6,
              "epoch_seconds": float(np.mean([h["seconds"] for h in hist])) if hist else None,
              "epochs": len(hist)}
         if a.refine:
             r["refine"] = refine_success(m.folder, val_dirs, a.refine_queries)
         results[v] = r
+    load_before = os.getloadavg()[0]
+    for v, ms in latency_ms(models, latency_image).items():
+        results[v]["latency_ms"] = ms
+    load = (load_before, os.getloadavg()[0])
     names = list(results)
 
     def row(label, fn, fmt="{:.3f}", paper=""):
@@ -143,7 +161,8 @@ def main(argv=None) -> int:
         row("classifier macro recall", lambda r, c=cond: r[c]["classifier_recall"], "{:.3f}",
             PAPER["classifier_recall"])
     print("-- cost")
-    row("descriptor latency, 1 thread (ms)", lambda r: r["latency_ms"], "{:.2f}")
+    row("descriptor latency, 1 thread (ms)", lambda r: r["latency_ms"], "{:.2f}",
+        f"load average {load[0]:.2f} → {load[1]:.2f}")
     row("model size (MB)", lambda r: r["size_mb"], "{:.2f}")
     row("training time per epoch (s)", lambda r: r["epoch_seconds"], "{:.0f}")
     row("epochs", lambda r: r["epochs"], "{:d}")
