@@ -20,7 +20,12 @@ def make_pose(rotation: np.ndarray | Rotation | None = None, translation=None) -
 
 def yaw_pose(yaw_rad: float, translation=(0.0, 0.0, 0.0)) -> np.ndarray:
     """Pose with a rotation about z by ``yaw_rad`` (R_z) and a translation."""
-    return make_pose(Rotation.from_euler("z", yaw_rad), translation)
+    # Built directly: scipy's Rotation costs ~40 µs a call, and a query builds a pose per yaw hypothesis.
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    T = np.eye(4)
+    T[:2, :2] = ((c, -s), (s, c))
+    T[:3, 3] = np.asarray(translation, dtype=float)
+    return T
 
 
 def invert(T: np.ndarray) -> np.ndarray:

@@ -139,6 +139,7 @@ class PreparedMap:
         self._normals = np.ascontiguousarray(self.cloud.normals()[:, :3])
         self.scipy_tree = cKDTree(self._points, leafsize=16, balanced_tree=False, compact_nodes=False)
         self._voxelmaps: dict[float, small_gicp.GaussianVoxelMap] = {}
+        self._near_grids: dict[float, NearMapGrid] = {}
 
     @property
     def points(self) -> np.ndarray:
@@ -161,6 +162,13 @@ class PreparedMap:
     def prepare_voxelmaps(self) -> None:
         for r in self.config.vgicp_resolutions_m:
             self.voxelmap(r)
+
+    def near_grid(self, radius_m: float) -> NearMapGrid:
+        """The "near the map" grid for ``radius_m`` (built on first use, then kept)."""
+        key = round(float(radius_m), 6)
+        if key not in self._near_grids:
+            self._near_grids[key] = NearMapGrid(self._points, radius_m)
+        return self._near_grids[key]
 
     def nearest_distances(self, points_map: np.ndarray, upper_bound_m: float = np.inf
                           ) -> tuple[np.ndarray, np.ndarray]:
@@ -185,6 +193,81 @@ class PreparedMap:
     def normals_of(self, idx: np.ndarray) -> np.ndarray:
         """(K, 3) unit normals of map points ``idx``."""
         return self._normals[idx]
+
+
+class NearMapGrid:
+    """"Is this point within about ``radius_m`` of the map?" as one array lookup per point.
+
+    Cells of ``radius_m / 2`` are marked when their centre lies within ``radius_m`` of the centre of a cell
+    holding a map point, so a point in a marked cell lies within radius_m + 1.73 cells of the map, and a
+    point within radius_m − 1.73 cells always falls in a marked cell (the test is exact up to the cell's
+    diagonal). Pre-scoring the seeds of a query asks this for thousands of points; a k-d tree query with
+    an upper bound took 7 ms for the 30 seeds of a typical query and 60 ms when the search widened
+    (bench_engine.py, tunnel world), the lookup well under 1 ms. Dense bits over the map's bounding box
+    when that is small (a tunnel: a few MB), else sorted cell keys and a binary search.
+    """
+
+    dense_limit_cells = 1 << 28  # 32 MB of bits
+
+    def __init__(self, points: np.ndarray, radius_m: float):
+        self.radius_m = float(radius_m)
+        self.cell = self.radius_m / 2.0
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        occupied = np.unique(np.floor(pts / self.cell).astype(np.int64), axis=0)
+        reach = 2  # cells: centre distance ≤ radius_m = 2 cells
+        r = np.arange(-reach, reach + 1)
+        offsets = np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+        offsets = offsets[np.einsum("ij,ij->i", offsets, offsets) <= reach * reach]
+        if len(occupied) == 0:
+            occupied = np.zeros((0, 3), np.int64)
+        self.lo = (occupied.min(axis=0) if len(occupied) else np.zeros(3, np.int64)) - reach
+        self.dims = (occupied.max(axis=0) + reach + 1 - self.lo) if len(occupied) else np.ones(3, np.int64)
+        marked = (occupied[:, None, :] + offsets[None]).reshape(-1, 3) - self.lo
+        flat = self._flat(marked)
+        total = int(np.prod(self.dims))
+        self.dense = total <= self.dense_limit_cells
+        if self.dense:
+            bits = np.zeros(total, dtype=bool)
+            bits[flat] = True
+            self._bits = np.packbits(bits, bitorder="little")
+        else:
+            self._keys = np.unique(flat)
+
+    def _flat(self, k: np.ndarray) -> np.ndarray:
+        return (k[:, 0] * self.dims[1] + k[:, 1]) * self.dims[2] + k[:, 2]
+
+    def _hits(self, xyz) -> np.ndarray:
+        """Marked-cell test for points given as three same-shape coordinate arrays (map frame). Axis by
+        axis on contiguous arrays: an (N, 3) layout made every step a strided pass, 6× slower."""
+        flat = inside = None
+        for a, c in enumerate(xyz):
+            k = np.floor(c * (1.0 / self.cell)).astype(np.int64) - self.lo[a]
+            ok = (k >= 0) & (k < self.dims[a])
+            inside = ok if inside is None else inside & ok
+            flat = k if flat is None else flat * self.dims[a] + k
+        flat[~inside] = 0
+        if self.dense:
+            hit = ((self._bits[flat >> 3] >> (flat & 7).astype(np.uint8)) & 1).astype(bool)
+        elif len(self._keys):
+            hit = self._keys[np.minimum(np.searchsorted(self._keys, flat), len(self._keys) - 1)] == flat
+        else:
+            hit = np.zeros(flat.shape, dtype=bool)
+        return hit & inside
+
+    def contains(self, points_map: np.ndarray) -> np.ndarray:
+        """(N,) bool: the point's cell is marked (it lies near the map)."""
+        p = np.asarray(points_map, dtype=np.float64).reshape(-1, 3)
+        return self._hits([np.ascontiguousarray(p[:, a]) for a in range(3)])
+
+    def share_near(self, points: np.ndarray, poses: np.ndarray) -> np.ndarray:
+        """(H,) share of the (P, 3) sensor-frame ``points`` that lie near the map when moved by each of the
+        (H, 4, 4) ``poses``: the pre-score of H seeds in one pass."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        T = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+        if len(p) == 0:
+            return np.zeros(len(T))
+        moved = T[:, :3, :3] @ np.ascontiguousarray(p.T) + T[:, :3, 3:]  # (H, 3, P): each axis contiguous
+        return self._hits([moved[:, 0], moved[:, 1], moved[:, 2]]).mean(axis=1)
 
 
 @dataclass
@@ -268,16 +351,42 @@ def verify(prepared: PreparedMap, scan: PreparedScan, pose: np.ndarray,
     return Verification(fitness, rmse, not reason, lam, axis, reason)
 
 
+def probe_points(points: np.ndarray, n: int) -> np.ndarray:
+    """An evenly strided subset of n points (deterministic): what cheap overlap tests look at."""
+    if len(points) <= n:
+        return points
+    return points[np.linspace(0, len(points) - 1, n).astype(np.int64)]
+
+
+def probe_fitness(prepared: PreparedMap, probe: np.ndarray, pose: np.ndarray,
+                  config: RefineConfig = RefineConfig()) -> float:
+    """``verify``'s inlier fraction on a few points only (a few hundred: ~0.2 ms)."""
+    moved = probe @ pose[:3, :3].T + pose[:3, 3]
+    d, plane, _ = prepared.nearest(moved, config.inlier_m)
+    return float(np.mean((d <= config.inlier_m) & (plane <= config.plane_m)))
+
+
 def refine(prepared: PreparedMap, scan: PreparedScan, T0: np.ndarray, descriptor_distance: float = 0.0,
-           config: RefineConfig = RefineConfig()) -> RefineOutcome:
+           config: RefineConfig = RefineConfig(), give_up_below: float = 0.0) -> RefineOutcome:
     """Register ``scan`` (sensor frame) to the map from ``T0`` (T_map_sensor) through the coarse-to-fine
-    stages, then verify the final pose."""
+    stages, then verify the final pose.
+
+    ``give_up_below`` > 0: before the first GICP stage, measure the fitness on 300 of the scan's points and
+    stop (rejected as "low-fitness", with that fitness) when it is below this: a caller that needs a pose
+    only if it fits nearly as well as one it already has skips the fine stage and the full verification
+    for the seeds that clearly do not."""
     T = np.asarray(T0, dtype=np.float64)
     converged = True
     iterations = 0
     for stage in config.stages:
         dist = stage.max_correspondence_m or config.coarse_threshold(descriptor_distance)
         source = scan.cloud
+        if give_up_below > 0 and stage.registration_type.upper() != "VGICP":
+            early = probe_fitness(prepared, probe_points(scan.points, 300), T, config)
+            if early < give_up_below:
+                return RefineOutcome(T, False, Verification(early, float("inf"), False, reason="low-fitness"),
+                                     iterations)
+            give_up_below = 0.0
         if stage.registration_type.upper() == "VGICP":
             res = small_gicp.align(prepared.voxelmap(dist), source, init_T_target_source=T,
                                    max_correspondence_distance=dist, num_threads=config.num_threads,

@@ -4,12 +4,14 @@ For each retrieved place i (nearest in q first) the yaw head gives δθ with T_p
 seed is T0 = T_map_place_i @ R_z(δθ). Registration (threedeg.refine) moves the scan from T0 onto the map;
 the verification (inlier fraction and point-to-plane residual) accepts or rejects it, and a rejected
 candidate passes the turn to the next one. A corridor looks alike from both ends, so every candidate also
-brings the yaw + 180° hypothesis (and the model's second yaw peak, when it gives one); all hypotheses are
-pre-scored at their seed (how much of the scan lands near the map) and registered best first, so the
-half turn costs a registration only where it is the better seed. Each seed's height is corrected by the
-difference between the scan's and the place's height above the floor (a drone in a ground-made map).
-When no top-k seed verifies, the next places by descriptor (up to ``widen_pool``) are pre-scored the same
-way and the best few registered: a weak descriptor then costs latency rather than the answer.
+brings the yaw + 180° hypothesis (and the model's second yaw peak, when it gives one). The seeds of the
+`candidate_pool` places nearest in q (the top-k and beyond) are pre-scored together at their seed — how
+much of the scan lands near the map, one grid lookup per point (refine.NearMapGrid) — and registered best
+first, by pre-score less a penalty for descriptor distance, a few at most: a weak descriptor then costs a
+registration or two rather than the answer, and a scan no seed explains costs a bounded time. Each
+seed's height is corrected by the difference between the scan's and the place's height above the floor
+(a drone in a ground-made map). After a pose is accepted, one rival seed far from it is registered to
+catch a map that repeats itself (RelocalizerConfig.rival_*).
 """
 
 from __future__ import annotations
@@ -23,13 +25,15 @@ import numpy as np
 
 from threedeg.database import PlaceDatabase, floor_height
 from threedeg.errors import InputError
-from threedeg.geometry import pose_to_tum, wrap_angle, yaw_of, yaw_pose
+from threedeg.geometry import pose_to_tum, wrap_angle, yaw_of
+from threedeg.model.yaw import correlation_from_spectra, spectra, yaw_from_correlation
 from threedeg.refine import (
     PaperRefineConfig,
     RefineConfig,
     RefineOutcome,
     Verification,
     prepare_scan,
+    probe_points,
     refine,
     refine_paper,
     relative_pose_error,
@@ -52,11 +56,16 @@ class RelocalizerConfig:
     prescore_points: int = 300
     prescore_m: float = 1.0
     min_prescore: float = 0.25  # below this a seed is hopeless: stop trying
-    max_attempts: int = 0  # registrations among the top-k; 0 → top_k
-    # When no top-k seed verifies: pre-score the places ranked top_k+1 … widen_pool by the descriptor and
-    # register the best `widen_attempts` of them (a weak descriptor then costs latency, not the answer).
-    widen_pool: int = 100
-    widen_attempts: int = 5
+    # The places nearest in q, up to `candidate_pool` of them (at least top_k), bring seeds; all are
+    # pre-scored in one pass (refine.NearMapGrid: ~2 ms for 300 seeds) and registered best first, by
+    # pre-score minus `descriptor_weight` per unit of descriptor distance beyond the nearest place's, at
+    # most `max_attempts` of them. A weak descriptor then costs a registration or two, not the answer:
+    # measured on the unseen tunnel (248 queries, benchmarks/bench_engine.py world), a seed within 2 m and
+    # 12° came first for 87 % of the queries by this order, within the first 5 for 91.5 %; ranking the
+    # top 10 by pre-score and only then the rest (the engine before) needed more than 5 for 17 %.
+    candidate_pool: int = 100
+    descriptor_weight: float = 0.5
+    max_attempts: int = 6
     max_height_offset_m: float = 5.0  # largest seed height correction (floor heights of scan and place)
     # Accept at once a verified pose this good; otherwise keep the best verified one over a few more tries.
     confident_fitness: float = 0.85
@@ -85,6 +94,19 @@ class RelocalizerConfig:
     # an alias that fits as well after registration fits about as well before it, and skipping the rest
     # keeps the common case to one or two registrations.
     rival_prescore_ratio: float = 0.8
+    # A rival registration gives up before its fine stage when its fitness on 300 points is below this
+    # share of the accepted fitness. Measured after the VGICP stages (refine.probe_fitness): registrations
+    # that end accepted had ≥ 0.94 in the room-and-pillar mine and the straight corridor, ≥ 0.62 (1st
+    # percentile; 0.5 at worst, the GICP stage then fixes it) in the unseen tunnel; rejected ones ≤ 0.60
+    # (99th percentile) in the tunnel, ≤ 0.89 in the mine. A rival counts only at ≥ 0.95 of the accepted
+    # fitness, so 0.7 spares the fine stage of almost every non-rival and of no verified rival seen.
+    rival_give_up: float = 0.7
+    rival_candidates: int = 8  # untried seeds away from the accepted pose whose exact overlap is compared
+    # A rival's place is at most this much farther from the scan in q than the accepted one. Measured with
+    # 8 rival registrations per query (100 queries per world): the two aliases found in the straight box
+    # corridor of bench_aliasing.py were 0.03 and 0.24 farther; non-aliases 0.11 (median) and 0.56 (p90).
+    rival_descriptor_margin: float = 0.3
+    spectra_cache_mb: float = 64.0  # keep the places' yaw-feature spectra up to this size (3deg-eq)
     threads: int = 1  # registration threads
     # "engine": the prepared map, coarse-to-fine GICP (threedeg.refine.refine); "paper": the authors'
     # later settings, target rebuilt per query (threedeg.refine.refine_paper), for comparison only.
@@ -200,6 +222,14 @@ class Relocalizer:
         self.paper_config = PaperRefineConfig(num_threads=config.threads)
         self.prepared = db.prepared_map  # built once here, not on the first query
         self.prepared.prepare_voxelmaps()
+        self.prepared.near_grid(config.prescore_m)
+        # The correlation yaw (3deg-eq) of a query against its pool of places needs each place's feature
+        # spectrum: computing them per query was 2.3 ms of 2.9 for 100 places, so keep them (when small).
+        self._w_spectra = None
+        if getattr(db.model, "variant", None) == "3deg-eq" and db.w.ndim == 3:
+            cols = db.w.shape[-1]
+            if db.w.shape[0] * db.w.shape[1] * (cols // 2 + 1) * 8 <= config.spectra_cache_mb * 2 ** 20:
+                self._w_spectra = spectra(db.w)
         self.class_names = tuple(getattr(db.model, "classes", ("straight", "junction", "turn")))
 
     # ------------------------------------------------------------------------------------ stages
@@ -238,27 +268,20 @@ class Relocalizer:
             raise InputError(f"--top-k must be ≥ 1, not {top_k}")
         t0 = time.perf_counter()
         db = self.db
-        pool = max(top_k, self.config.widen_pool)
+        pool = max(top_k, self.config.candidate_pool)
         dist, idx = db.index.query(obs.q, pool)
         k = min(top_k, len(idx))
-        yaw, second = self._yaws(obs, idx[:k])
+        yaw, second = self._yaws(obs, idx)
         candidates = [Candidate(int(db.place_ids[i]), float(d), float(y))
                       for i, d, y in zip(idx[:k], dist[:k], yaw)]
         t1 = time.perf_counter()
 
         scan = prepare_scan(obs.points, self.refine_config)
-        probe = _probe_points(scan.points, self.config.prescore_points)
+        probe = probe_points(scan.points, self.config.prescore_points)
         search = _Search()
-        self._try(obs, scan, probe, idx[:k], dist[:k], yaw, second, candidates, self.config.max_attempts or k,
-                  search)
-        if not search.verified and len(idx) > k and self.config.widen_attempts > 0 and not search.degenerate_stop:
-            # The top-k did not verify: widen to the next places in descriptor order. Their seeds are
-            # pre-scored together (one batched search), so only the few that fit the map get registered.
-            wyaw, wsecond = self._yaws(obs, idx[k:])
-            self._try(obs, scan, probe, idx[k:], dist[k:], wyaw, wsecond, None, self.config.widen_attempts,
-                      search)
+        self._try(obs, scan, probe, idx, dist, yaw, second, candidates, self.config.max_attempts, search)
         if search.verified and self.config.rival_attempts > 0:
-            self._look_for_rivals(obs, scan, search)
+            self._look_for_rivals(obs, scan, probe, search)
         best, rival = search.decide(self.config)
         t2 = time.perf_counter()
         timing = {"descriptor": obs.descriptor_ms, "search": 1000 * (t1 - t0), "refine": 1000 * (t2 - t1)}
@@ -273,22 +296,26 @@ class Relocalizer:
             rejected = search.best_rejected[1] if search.best_rejected is not None else None
             return RelocalizationResult(False, None, None, None, None, candidates, obs.classes, timing,
                                         search.attempts, reason, rejected, counts)
-        place, out = best
+        place, out, _ = best
         return RelocalizationResult(True, out.pose, place, out.verification.fitness, out.verification.rmse,
                                     candidates, obs.classes, timing, search.attempts, None, None, counts)
 
-    def _height_offset(self, obs: Observation, i: int) -> float:
-        """How much higher the scan's sensor sits above the floor than place i's (0 when either is unknown or
-        the two agree within 0.3 m): a drone querying a map made by a ground robot, or the reverse."""
+    def _height_offsets(self, obs: Observation, idx: np.ndarray) -> np.ndarray:
+        """How much higher the scan's sensor sits above the floor than each place's (0 when either is
+        unknown or the two agree within 0.3 m): a drone querying a map made by a ground robot, or the
+        reverse."""
         if self.db.floor_heights is None or not np.isfinite(obs.floor_height):
-            return 0.0
-        dz = obs.floor_height - float(self.db.floor_heights[i])
-        if not np.isfinite(dz) or abs(dz) < 0.3:
-            return 0.0
-        return float(np.clip(dz, -self.config.max_height_offset_m, self.config.max_height_offset_m))
+            return np.zeros(len(idx))
+        dz = obs.floor_height - np.asarray(self.db.floor_heights, dtype=np.float64)[idx]
+        dz = np.where(np.isfinite(dz) & (np.abs(dz) >= 0.3), dz, 0.0)
+        return np.clip(dz, -self.config.max_height_offset_m, self.config.max_height_offset_m)
 
     def _yaws(self, obs: Observation, idx: np.ndarray):
-        est = self.db.model.yaw(obs.w, self.db.w[idx])
+        if self._w_spectra is not None:
+            est = yaw_from_correlation(correlation_from_spectra(spectra(obs.w), self._w_spectra[idx],
+                                                                self.db.w.shape[-1]))
+        else:
+            est = self.db.model.yaw(obs.w, self.db.w[idx])
         yaw = np.asarray(est.yaw_rad, dtype=np.float64).reshape(-1)
         second = None
         if self.config.use_second_yaw and getattr(est, "second_yaw_rad", None) is not None:
@@ -303,18 +330,29 @@ class Relocalizer:
         # Hypotheses: every place's yaw, its half turn (corridors look alike from both ends) and the
         # model's second yaw peak. Each is pre-scored by how much of the scan lands near the map at T0
         # (cheap: a few hundred points, one bounded nearest-neighbour query), and registered best first.
-        hypotheses = []  # (rank, T0)
-        for rank, y in enumerate(yaw):
-            hyps = [y, y + np.pi]
-            if second is not None and abs(wrap_angle(second[rank] - y)) > np.radians(20):
-                hyps.append(second[rank])
-            dz = self._height_offset(obs, idx[rank])
-            for h in hyps:
-                T0 = db.poses[idx[rank]] @ yaw_pose(h)
-                T0[2, 3] += dz
-                hypotheses.append((rank, T0))
-        scores = _prescore(self.prepared, probe, np.stack([T0 for _, T0 in hypotheses]), self.config.prescore_m)
-        order = np.lexsort((np.arange(len(hypotheses)), -np.round(scores, 2)))
+        # Built for all places at once (a pool of 100 places has ~300 hypotheses): per rank y, y + π, then
+        # the second peak where it differs from both by more than 20° (in a corridor the second peak is
+        # often the half turn itself, and registering it twice wasted an attempt).
+        angles = np.stack([yaw, yaw + np.pi, yaw if second is None else second], axis=1)
+        use = np.ones_like(angles, dtype=bool)
+        if second is None:
+            use[:, 2] = False
+        else:
+            apart = np.radians(20)
+            use[:, 2] = (np.abs(wrap_angle(second - yaw)) > apart) & (np.abs(wrap_angle(second - yaw - np.pi)) > apart)
+        ranks = np.nonzero(use)[0]
+        angles = angles[use]
+        turn = np.zeros((len(angles), 4, 4))
+        turn[:, 0, 0] = turn[:, 1, 1] = np.cos(angles)
+        turn[:, 1, 0] = np.sin(angles)
+        turn[:, 0, 1] = -turn[:, 1, 0]
+        turn[:, 2, 2] = turn[:, 3, 3] = 1.0
+        seeds = db.poses[np.asarray(idx)[ranks]] @ turn
+        seeds[:, 2, 3] += self._height_offsets(obs, np.asarray(idx))[ranks]
+        hypotheses = list(zip(ranks.tolist(), seeds))  # (rank, T0)
+        scores = _prescore(self.prepared, probe, seeds, self.config.prescore_m)
+        priority = scores - self.config.descriptor_weight * (np.asarray(dist)[ranks] - float(np.min(dist)))
+        order = np.lexsort((np.arange(len(hypotheses)), -np.round(priority, 3)))
         attempts = 0
         first_verified = len(search.verified)
         stop = len(order)
@@ -326,13 +364,14 @@ class Relocalizer:
             attempts += 1
             out, ok = self._register(obs, scan, idx[rank], T0, float(dist[rank]))
             v = out.verification
-            if candidates is not None:
+            if candidates is not None and rank < len(candidates):
                 c = candidates[rank]
                 if c.fitness is None or v.fitness > c.fitness:
                     c.fitness = v.fitness
             if ok:
-                search.verified.append((int(db.place_ids[idx[rank]]), out))
-                search.best_prescore = max(search.best_prescore, float(scores[h]))
+                search.verified.append((int(db.place_ids[idx[rank]]), out, float(dist[rank])))
+                if search.best_seed is None or scores[h] > search.best_prescore:
+                    search.best_prescore, search.best_seed = float(scores[h]), T0
             else:
                 search.reject(v.reason or "slid", v)
                 if v.reason == "degenerate" and self.config.stop_when_degenerate and not search.verified:
@@ -340,44 +379,63 @@ class Relocalizer:
                     stop = n + 1
                     break
             found = search.verified[first_verified:]
-            if found and (max(o.verification.fitness for _, o in found) >= self.config.confident_fitness
+            if found and (max(o.verification.fitness for _, o, _ in found) >= self.config.confident_fitness
                           or attempts >= self.config.attempts_after_accept + 1):
                 stop = n + 1
                 break
         search.attempts += attempts
         for h in order[stop:]:
+            rank, T0 = hypotheses[h]
             if scores[h] >= self.config.min_prescore:
-                rank, T0 = hypotheses[h]
                 search.untried.append((float(scores[h]), int(idx[rank]), float(dist[rank]), T0))
 
-    def _register(self, obs, scan, i: int, T0: np.ndarray, distance: float) -> tuple[RefineOutcome, bool]:
+    def _register(self, obs, scan, i: int, T0: np.ndarray, distance: float,
+                  give_up_below: float = 0.0) -> tuple[RefineOutcome, bool]:
         """Register the scan from seed T0 at place index i; (outcome, verified and not slid away)."""
         db, cfg = self.db, self.refine_config
         if self.config.refiner == "paper":
             pose = refine_paper(db.map_points, obs.points, T0, db.poses[i][:3, 3], self.paper_config)
             out = RefineOutcome(pose, True, verify(self.prepared, scan, pose, cfg), 0)
         else:
-            out = refine(self.prepared, scan, T0, distance, cfg)
+            out = refine(self.prepared, scan, T0, distance, cfg, give_up_below)
         shift = float(np.linalg.norm(out.pose[:3, 3] - db.poses[i][:3, 3]))
         return out, bool(out.verification.accepted and shift <= self.config.max_shift_m)
 
-    def _look_for_rivals(self, obs, scan, search: _Search) -> None:
+    def _look_for_rivals(self, obs, scan, probe, search: _Search) -> None:
         """Register a few untried seeds away from the best verified pose (see RelocalizerConfig.rival_*)."""
         cfg = self.config
-        best = max(search.verified, key=lambda r: r[1].verification.fitness)[1].pose
-        tried = 0
-        for prescore, i, distance, T0 in sorted(search.untried, key=lambda u: -u[0]):
-            if tried >= cfg.rival_attempts:
-                break
-            if prescore < cfg.rival_prescore_ratio * search.best_prescore:
-                break  # sorted: the rest overlap the scan even less than the accepted seed did
+        _, accepted, accepted_distance = max(search.verified, key=lambda r: r[1].verification.fitness)
+        best = accepted.pose
+        away = []
+        for _score, i, distance, T0 in sorted(search.untried, key=lambda u: -u[0]):
+            # An alias looks alike to the descriptor too: a place much farther from the scan in q than the
+            # accepted one is not one (and trying such seeds made the rival search register for most
+            # queries of the tunnel benchmark).
+            if distance > accepted_distance + cfg.rival_descriptor_margin:
+                continue
             dt, dr = relative_pose_error(T0, best)
-            if dt < cfg.rival_seed_m and dr < cfg.rival_seed_deg:
-                continue  # it would converge to the same pose
+            if dt >= cfg.rival_seed_m or dr >= cfg.rival_seed_deg:  # nearer ones converge to the same pose
+                away.append((i, distance, T0))
+                if len(away) >= cfg.rival_candidates:
+                    break
+        if not away:
+            return
+        # The grid's pre-score is coarse (a tunnel is "near the map" from almost any seed in it), so the
+        # gate compares exact overlaps (k-d tree, ~0.2 ms a seed) of the accepted seed and the rivals.
+        exact = _overlap(self.prepared, probe, np.stack([search.best_seed] + [T0 for _, _, T0 in away]),
+                         cfg.prescore_m)
+        tried = 0
+        for j in np.argsort(-exact[1:], kind="stable"):
+            if tried >= cfg.rival_attempts or exact[1 + j] < cfg.rival_prescore_ratio * exact[0]:
+                break  # sorted: the rest overlap the scan even less than the accepted seed did
+            i, distance, T0 = away[j]
             tried += 1
-            out, ok = self._register(obs, scan, i, T0, distance)
+            # Only a pose that fits about as well as the accepted one matters here: give up early on the
+            # rest (see rival_give_up).
+            out, ok = self._register(obs, scan, i, T0, distance,
+                                     cfg.rival_give_up * accepted.verification.fitness)
             if ok:
-                search.verified.append((int(self.db.place_ids[i]), out))
+                search.verified.append((int(self.db.place_ids[i]), out, distance))
             else:
                 search.reject(out.verification.reason or "slid", out.verification)
         search.attempts += tried
@@ -387,11 +445,12 @@ class _Search:
     """What the registrations of one query found: verified poses, why the others were rejected."""
 
     def __init__(self):
-        self.verified: list[tuple[int, RefineOutcome]] = []  # (place id, outcome)
+        self.verified: list[tuple[int, RefineOutcome, float]] = []  # (place id, outcome, descriptor distance)
         self.counts: dict[str, int] = {}
         self.best_rejected: tuple[str, Verification] | None = None  # the best-fitting rejected pose
         self.untried: list[tuple[float, int, float, np.ndarray]] = []  # (pre-score, place index, distance, T0)
         self.best_prescore = 0.0  # pre-score of the best-overlapping seed that verified
+        self.best_seed: np.ndarray | None = None  # that seed
         self.attempts = 0
         self.degenerate_stop = False
 
@@ -415,18 +474,17 @@ class _Search:
         return best, None
 
 
-def _probe_points(points: np.ndarray, n: int) -> np.ndarray:
-    """An evenly strided subset of the (downsampled) scan, deterministic."""
-    if len(points) <= n:
-        return points
-    return points[np.linspace(0, len(points) - 1, n).astype(np.int64)]
+def _overlap(prepared, probe: np.ndarray, seeds: np.ndarray, radius_m: float) -> np.ndarray:
+    """(H,) share of the probe points within radius_m of a map point at each of H seeds (exact, k-d tree)."""
+    moved = probe[None] @ np.swapaxes(seeds[:, :3, :3], 1, 2) + seeds[:, None, :3, 3]
+    d, _ = prepared.nearest_distances(moved.reshape(-1, 3), radius_m)
+    return np.mean(d.reshape(len(seeds), -1) <= radius_m, axis=1)
 
 
 def _prescore(prepared, probe: np.ndarray, seeds: np.ndarray, radius_m: float) -> np.ndarray:
-    """(H,) share of the probe points within radius_m of the map at each of H seeds (one batched search)."""
-    moved = np.einsum("hij,pj->hpi", seeds[:, :3, :3], probe) + seeds[:, None, :3, 3]
-    d, _ = prepared.nearest_distances(moved.reshape(-1, 3), radius_m)
-    return np.mean(d.reshape(len(seeds), -1) <= radius_m, axis=1)
+    """(H,) share of the probe points near the map (within about radius_m, refine.NearMapGrid) at each of H
+    seeds: one lookup per moved point."""
+    return prepared.near_grid(radius_m).share_near(probe, seeds)
 
 
 def cmd_locate(scan: Path, db: Path, top_k: int = 10, json_out: bool = False) -> int:

@@ -31,10 +31,18 @@ def circular_correlation(w_query: np.ndarray, w_candidates: np.ndarray) -> np.nd
     wc = np.asarray(w_candidates, dtype=np.float32)
     if wc.ndim == wq.ndim:
         wc = wc[None]
-    n = wq.shape[-1]
-    fq = np.fft.rfft(wq, axis=-1)
-    fc = np.fft.rfft(wc, axis=-1)
-    return np.fft.irfft((fc * np.conj(fq)[None]).sum(axis=1), n=n, axis=-1)
+    return correlation_from_spectra(spectra(wq), spectra(wc), wq.shape[-1])
+
+
+def spectra(w: np.ndarray) -> np.ndarray:
+    """FFT of per-column features along the columns (complex64): computed once per place, a database's
+    spectra can be kept and reused by every query (``correlation_from_spectra``)."""
+    return np.fft.rfft(np.asarray(w, dtype=np.float32), axis=-1)
+
+
+def correlation_from_spectra(f_query: np.ndarray, f_candidates: np.ndarray, cols: int) -> np.ndarray:
+    """``circular_correlation`` from spectra: f_query (C, F), f_candidates (K, C, F); cols W."""
+    return np.fft.irfft((f_candidates * np.conj(f_query)[None]).sum(axis=1), n=cols, axis=-1)
 
 
 def _parabolic_offset(c: np.ndarray, k: np.ndarray) -> np.ndarray:
