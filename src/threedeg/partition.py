@@ -19,6 +19,10 @@ from scipy.spatial import cKDTree  # only to measure the map's point spacing
 from threedeg.lidar import LidarModel
 from threedeg.projection import RangeImageSpec, nearest_per_pixel, nearest_row
 
+# np.degrees on float32 is x * (180f / πf) (numpy's npy_rad2degf), but runs a slow scalar loop (117 µs vs
+# 10 µs per 100k values, measured): the same product, written out, gives the same bits.
+_RAD2DEG_F32 = np.float32(180.0) / np.float32(np.pi)
+
 
 @dataclass(frozen=True)
 class PartitionConfig:
@@ -112,15 +116,19 @@ class CellIndex:
         self.starts = np.concatenate([[0], first]).astype(np.int64) if n else first.astype(np.int64)
         self.cells = flat[self.starts]
         self.ends = np.append(self.starts[1:], n).astype(np.int64)
+        # A point's cell comes from float32 arithmetic: it may stick out of its cell's box by a few ulps of its
+        # coordinates (~6e-8 relative); the cells a crop skips stay this far clear of the shell.
+        self.margin = 0.01 + 1e-6 * (float(np.abs(xyz[:3]).max()) if n else 0.0)
 
     @property
     def points(self) -> np.ndarray:
         """(N, 3) view of the points, cell by cell."""
         return self.xyz.T
 
-    def box(self, centre: np.ndarray, outer: float) -> np.ndarray:
+    def box(self, centre: np.ndarray, outer: float, inner: float = 0.0) -> np.ndarray:
         """(3, M) points of every cell that meets the cube of half-width ``outer`` around ``centre``, in
-        storage order (a view when they are one slice)."""
+        storage order (a view when they are one slice), less the cells that lie wholly outside the shell
+        inner ≤ ‖p − centre‖ ≤ outer (with a margin far above float32 rounding: no point of the shell is lost)."""
         empty = self.xyz[:, :0]
         if len(self.cells) == 0:
             return empty
@@ -130,10 +138,21 @@ class CellIndex:
             return empty
         ix, iy, iz = np.meshgrid(*(np.arange(a, b + 1) for a, b in zip(lo, hi)), indexing="ij")
         wanted = ((ix * self.dims[1] + iy) * self.dims[2] + iz).ravel()
-        pos = np.searchsorted(self.cells, wanted)
-        valid = pos < len(self.cells)
-        pos, wanted = pos[valid], wanted[valid]
-        pos = pos[self.cells[pos] == wanted]
+        pos = np.minimum(np.searchsorted(self.cells, wanted), len(self.cells) - 1)
+        hit = self.cells[pos] == wanted
+        pos = pos[hit]
+        if len(pos) == 0:
+            return empty
+        # Nearest and farthest point of each cell's box from the centre.
+        c = np.asarray(centre, dtype=np.float64)[:, None]
+        box_lo = (np.stack([ix.ravel()[hit], iy.ravel()[hit], iz.ravel()[hit]]) + self.lo[:, None]) * self.cell
+        box_hi = box_lo + self.cell
+        near = np.maximum(np.maximum(box_lo - c, c - box_hi), 0.0)
+        far = np.maximum(np.abs(c - box_lo), np.abs(c - box_hi))
+        eps = self.margin + 1e-6 * float(np.abs(c).max())
+        meets = np.sqrt(np.sum(near * near, axis=0)) <= outer + eps
+        meets &= np.sqrt(np.sum(far * far, axis=0)) >= inner - eps
+        pos = pos[meets]
         if len(pos) == 0:
             return empty
         # Neighbouring cells in storage order are one slice: copy runs, not cells.
@@ -145,11 +164,14 @@ class CellIndex:
         return np.concatenate([self.xyz[:, s:e] for s, e in zip(run_s.tolist(), run_e.tolist())], axis=1)
 
     def _crop(self, centre: np.ndarray, inner: float, outer: float):
-        chunk = self.box(centre, outer)
+        chunk = self.box(centre, outer, inner)
         c = np.asarray(centre).astype(np.float32)
         dx, dy, dz = chunk[0] - c[0], chunk[1] - c[1], chunk[2] - c[2]
         d2 = dx * dx + dy * dy + dz * dz
-        return chunk, (dx, dy, dz), np.flatnonzero((d2 >= inner * inner) & (d2 < outer * outer))
+        within = d2 < outer * outer
+        if inner > 0:  # d2 ≥ 0 always holds: one pass less for the innermost level
+            within &= d2 >= inner * inner
+        return chunk, (dx, dy, dz), np.flatnonzero(within)
 
     def shell(self, centre: np.ndarray, inner: float, outer: float):
         """(dx, dy, dz) = p − centre (float32 rows) of the points with inner ≤ ‖p − centre‖ < outer."""
@@ -190,7 +212,11 @@ class MapPartitioner:
         self.spec = RangeImageSpec(self.spec.rows, self.spec.cols, self.spec.fov_down_deg, self.spec.fov_up_deg,
                                    lidar.range_min_m, min(lidar.range_max_m, config.radius_m),
                                    self.spec.row_elevations_deg)
-        self.row_elevations = np.asarray(self.spec.row_elevations_deg)
+        self.row_elevations = np.asarray(self.spec.row_elevations_deg, dtype=float)
+        steps = -np.diff(self.row_elevations)
+        # Evenly spaced beams: the beam nearest a pitch is arithmetic (as in projection.nearest_row).
+        self._even_rows = (self.row_elevations[0], steps[0]) if len(steps) and np.allclose(
+            steps, steps[0], rtol=0, atol=1e-6) else None
         beams = lidar.beam_elevations_deg()
         # A beam samples at most half-way to its neighbour.
         self.half_spacing_deg = 0.5 * float(np.min(np.diff(beams))) if len(beams) > 1 else 0.5 * lidar.fov_deg
@@ -247,13 +273,18 @@ class MapPartitioner:
         spec = self.spec
         r = np.sqrt(x * x + y * y + z * z)
         with np.errstate(invalid="ignore", divide="ignore"):
-            pitch = np.degrees(np.arcsin(np.clip(z / r, -1.0, 1.0)))
+            pitch = np.arcsin(np.clip(z / r, -1.0, 1.0)) * _RAD2DEG_F32
             inside = (r > spec.range_min_m) & (r < spec.range_max_m)
             inside &= (pitch >= spec.fov_down_deg) & (pitch <= spec.fov_up_deg)
-            v = nearest_row(pitch, spec.row_elevations_deg)
+            if self._even_rows is not None:  # projection.nearest_row's arithmetic, without its per-call checks
+                top, step = self._even_rows
+                v = np.rint((top - pitch) / step).astype(np.int64)
+                np.clip(v, 0, len(self.row_elevations) - 1, out=v)
+            else:
+                v = nearest_row(pitch, spec.row_elevations_deg)
             gap = np.abs(pitch - self.row_elevations[v])
             half_voxel = 0.5 * np.full(1, voxel, dtype=np.float32)
-            spread = np.degrees(half_voxel / np.maximum(r, 1e-3))
+            spread = (half_voxel / np.maximum(r, 1e-3)) * _RAD2DEG_F32
         tol = np.clip(spread, self.config.band_deg, self.half_spacing_deg)
         ok = np.flatnonzero(inside & (gap <= tol))
         x, y, z, r, v = x[ok], y[ok], z[ok], r[ok], v[ok]
