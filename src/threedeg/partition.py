@@ -125,24 +125,24 @@ class CellIndex:
         """(N, 3) view of the points, cell by cell."""
         return self.xyz.T
 
-    def box(self, centre: np.ndarray, outer: float, inner: float = 0.0) -> np.ndarray:
-        """(3, M) points of every cell that meets the cube of half-width ``outer`` around ``centre``, in
-        storage order (a view when they are one slice), less the cells that lie wholly outside the shell
-        inner ≤ ‖p − centre‖ ≤ outer (with a margin far above float32 rounding: no point of the shell is lost)."""
-        empty = self.xyz[:, :0]
+    def runs(self, centre: np.ndarray, outer: float, inner: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """(starts, ends) of the storage slices holding every cell that meets the cube of half-width ``outer``
+        around ``centre``, less the cells wholly outside the shell inner ≤ ‖p − centre‖ ≤ outer (with a margin
+        far above float32 rounding: no point of the shell is lost). Neighbouring cells make one slice."""
+        none = np.zeros(0, np.int64), np.zeros(0, np.int64)
         if len(self.cells) == 0:
-            return empty
+            return none
         lo = np.maximum(np.floor((centre - outer) / self.cell).astype(np.int64) - self.lo, 0)
         hi = np.minimum(np.floor((centre + outer) / self.cell).astype(np.int64) - self.lo, self.dims - 1)
         if np.any(hi < lo):
-            return empty
+            return none
         ix, iy, iz = np.meshgrid(*(np.arange(a, b + 1) for a, b in zip(lo, hi)), indexing="ij")
         wanted = ((ix * self.dims[1] + iy) * self.dims[2] + iz).ravel()
         pos = np.minimum(np.searchsorted(self.cells, wanted), len(self.cells) - 1)
         hit = self.cells[pos] == wanted
         pos = pos[hit]
         if len(pos) == 0:
-            return empty
+            return none
         # Nearest and farthest point of each cell's box from the centre.
         c = np.asarray(centre, dtype=np.float64)[:, None]
         box_lo = (np.stack([ix.ravel()[hit], iy.ravel()[hit], iz.ravel()[hit]]) + self.lo[:, None]) * self.cell
@@ -154,34 +154,42 @@ class CellIndex:
         meets &= np.sqrt(np.sum(far * far, axis=0)) >= inner - eps
         pos = pos[meets]
         if len(pos) == 0:
-            return empty
-        # Neighbouring cells in storage order are one slice: copy runs, not cells.
+            return none
         brk = np.flatnonzero(np.diff(pos) != 1)
-        run_s = self.starts[pos[np.concatenate([[0], brk + 1])]]
-        run_e = self.ends[pos[np.append(brk, len(pos) - 1)]]
+        return self.starts[pos[np.concatenate([[0], brk + 1])]], self.ends[pos[np.append(brk, len(pos) - 1)]]
+
+    def box(self, centre: np.ndarray, outer: float, inner: float = 0.0) -> np.ndarray:
+        """(3, M) points of the slices of ``runs``, in storage order (a view when they are one slice)."""
+        run_s, run_e = self.runs(centre, outer, inner)
         if len(run_s) == 1:
             return self.xyz[:, run_s[0]:run_e[0]]
-        return np.concatenate([self.xyz[:, s:e] for s, e in zip(run_s.tolist(), run_e.tolist())], axis=1)
+        return np.concatenate([self.xyz[:, s:e] for s, e in zip(run_s.tolist(), run_e.tolist())] or
+                              [self.xyz[:, :0]], axis=1)
 
     def _crop(self, centre: np.ndarray, inner: float, outer: float):
-        chunk = self.box(centre, outer, inner)
-        c = np.asarray(centre).astype(np.float32)
-        dx, dy, dz = chunk[0] - c[0], chunk[1] - c[1], chunk[2] - c[2]
-        d2 = dx * dx + dy * dy + dz * dz
+        """(3, M) p − centre (float32) of the points of ``runs``, and the indices of those in the shell."""
+        run_s, run_e = self.runs(centre, outer, inner)
+        c = np.asarray(centre).astype(np.float32)[:, None]
+        d = np.empty((3, int(np.sum(run_e - run_s))), np.float32)
+        at = 0
+        for s, e in zip(run_s.tolist(), run_e.tolist()):  # gather and subtract in one pass
+            np.subtract(self.xyz[:, s:e], c, out=d[:, at:at + e - s])
+            at += e - s
+        d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
         within = d2 < outer * outer
         if inner > 0:  # d2 ≥ 0 always holds: one pass less for the innermost level
             within &= d2 >= inner * inner
-        return chunk, (dx, dy, dz), np.flatnonzero(within)
+        return d, np.flatnonzero(within)
 
     def shell(self, centre: np.ndarray, inner: float, outer: float):
         """(dx, dy, dz) = p − centre (float32 rows) of the points with inner ≤ ‖p − centre‖ < outer."""
-        _, d, keep = self._crop(centre, inner, outer)
-        return tuple(a.take(keep) for a in d)
+        d, keep = self._crop(centre, inner, outer)
+        return d[0].take(keep), d[1].take(keep), d[2].take(keep)
 
     def ball(self, centre: np.ndarray, inner: float, outer: float) -> np.ndarray:
         """Points with inner ≤ ‖p − centre‖ < outer, (M, 3) float32."""
-        chunk, _, keep = self._crop(centre, inner, outer)
-        return np.ascontiguousarray(chunk.take(keep, axis=1).T)
+        _, keep = self._crop(centre, inner, outer)
+        return np.ascontiguousarray(self.box(centre, outer, inner).take(keep, axis=1).T)
 
 
 class MapPartitioner:
