@@ -130,6 +130,12 @@ def test_scan_from_outside_the_map_is_not_localized(sim_world, tmp_path, capsys)
     out = json.loads(capsys.readouterr().out)
     assert code == 1 and out["success"] is False and out["pose"] is None
     assert len(out["candidates"]) == 10
+    # A scan nothing explains costs a bounded number of registrations, however many seeds the pool holds.
+    from threedeg.database import PlaceDatabase
+    from threedeg.relocalize import Relocalizer, RelocalizerConfig
+
+    res = Relocalizer(PlaceDatabase.load(root / "db")).locate(scan.xyz, top_k=10)
+    assert not res.success and 0 < res.attempts <= RelocalizerConfig().max_attempts
 
 
 def test_locate_json_matches_the_contract(sim_world, tmp_path, capsys):
