@@ -134,3 +134,14 @@ def test_reexport_refuses_a_folder_without_weights(tmp_path):
     with pytest.raises(InputError, match="weights.safetensors"):
         reexport_descriptor(bad, tmp_path / "out")
     assert not (tmp_path / "out").exists()
+
+
+def test_describe_many_equals_one_by_one(tmp_path):
+    _, _, rt = _saved(tmp_path, eq_net())
+    imgs = corridor_images(5)
+    many = rt.describe(imgs)
+    for i, img in enumerate(imgs):
+        one = rt.describe(img)
+        assert np.max(np.abs(one.q[0] - many.q[i])) <= 1e-6 and np.max(np.abs(one.w[0] - many.w[i])) <= 1e-6
+        assert np.max(np.abs(one.class_probs[0] - many.class_probs[i])) <= 1e-6
+    assert many.q.shape[0] == 5 and many.class_probs.shape == (5, 3)

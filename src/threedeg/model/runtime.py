@@ -24,7 +24,11 @@ from threedeg.projection import RangeImageSpec, project
 __all__ = ["DEFAULT_MODEL_DIR", "DescriptorModel", "Descriptors", "YawEstimate", "sha256_file"]
 
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parent.parent / "data" / "models" / "default"
-BATCH = 64  # images per onnxruntime call when describing many places
+# Images per onnxruntime call when describing many places. One: a 16 × 360 image's activations (the first
+# conv's output alone is 0.75 MB) stay in the core's cache only one image at a time, so larger batches are
+# slower per image on the CPU provider: 1.02 / 1.06 / 1.13 / 1.68 ms per image at 1 / 2 / 4 / 64 for 3deg-eq
+# (CPU time, 1 thread, 128 map images; 3deg and oreos alike).
+BATCH = 1
 
 
 @dataclass
