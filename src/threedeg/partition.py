@@ -127,6 +127,11 @@ class CellIndex:
         self.starts = np.concatenate([[0], first]).astype(np.int64) if n else first.astype(np.int64)
         self.cells = flat[self.starts]
         self.ends = np.append(self.starts[1:], n).astype(np.int64)
+        # Lower corner of each occupied cell's box, (3, cells) float64.
+        stride = int(self.dims[1] * self.dims[2])
+        self._stride = stride
+        self._box_lo = (np.stack([self.cells // stride, (self.cells // self.dims[2]) % self.dims[1],
+                                  self.cells % self.dims[2]]) + self.lo[:, None]) * self.cell
         # A point's cell comes from float32 arithmetic: it may stick out of its cell's box by a few ulps of its
         # coordinates (~6e-8 relative); the cells a crop skips stay this far clear of the shell.
         self.margin = 0.01 + 1e-6 * (float(np.abs(xyz[:3]).max()) if n else 0.0)
@@ -137,33 +142,29 @@ class CellIndex:
         return self.xyz.T
 
     def runs(self, centre: np.ndarray, outer: float, inner: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """(starts, ends) of the storage slices holding every cell that meets the cube of half-width ``outer``
-        around ``centre``, less the cells wholly outside the shell inner ≤ ‖p − centre‖ ≤ outer (with a margin
-        far above float32 rounding: no point of the shell is lost). Neighbouring cells make one slice."""
+        """(starts, ends) of the storage slices holding every cell that meets the shell
+        inner ≤ ‖p − centre‖ ≤ outer, with a margin far above float32 rounding (no point of the shell is lost),
+        in storage order; neighbouring cells make one slice."""
         none = np.zeros(0, np.int64), np.zeros(0, np.int64)
         if len(self.cells) == 0:
             return none
-        lo = np.maximum(np.floor((centre - outer) / self.cell).astype(np.int64) - self.lo, 0)
-        hi = np.minimum(np.floor((centre + outer) / self.cell).astype(np.int64) - self.lo, self.dims - 1)
-        if np.any(hi < lo):
+        c = np.asarray(centre, dtype=np.float64)
+        # Cells are sorted x-major: those within reach in x are one range of the cell list; the distance test
+        # below drops the ones too far in y or z (cheaper than listing the cube's cells one by one).
+        kx = np.floor((c[0] + np.array([-outer, outer])) / self.cell).astype(np.int64) - self.lo[0]
+        a, b = np.searchsorted(self.cells, [kx[0] * self._stride, (kx[1] + 1) * self._stride])
+        if b <= a:
             return none
-        ix, iy, iz = np.meshgrid(*(np.arange(a, b + 1) for a, b in zip(lo, hi)), indexing="ij")
-        wanted = ((ix * self.dims[1] + iy) * self.dims[2] + iz).ravel()
-        pos = np.minimum(np.searchsorted(self.cells, wanted), len(self.cells) - 1)
-        hit = self.cells[pos] == wanted
-        pos = pos[hit]
-        if len(pos) == 0:
-            return none
-        # Nearest and farthest point of each cell's box from the centre.
-        c = np.asarray(centre, dtype=np.float64)[:, None]
-        box_lo = (np.stack([ix.ravel()[hit], iy.ravel()[hit], iz.ravel()[hit]]) + self.lo[:, None]) * self.cell
-        box_hi = box_lo + self.cell
-        near = np.maximum(np.maximum(box_lo - c, c - box_hi), 0.0)
-        far = np.maximum(np.abs(c - box_lo), np.abs(c - box_hi))
+        box_lo = self._box_lo[:, a:b]
+        d_lo = box_lo - c[:, None]  # from the centre to each box's lower and upper faces
+        d_hi = d_lo + self.cell
+        near = np.maximum(np.maximum(d_lo, -d_hi), 0.0)
+        far = np.maximum(np.abs(d_lo), np.abs(d_hi))
         eps = self.margin + 1e-6 * float(np.abs(c).max())
-        meets = np.sqrt(np.sum(near * near, axis=0)) <= outer + eps
-        meets &= np.sqrt(np.sum(far * far, axis=0)) >= inner - eps
-        pos = pos[meets]
+        meets = near[0] * near[0] + near[1] * near[1] + near[2] * near[2] <= (outer + eps) ** 2
+        if inner - eps > 0:
+            meets &= far[0] * far[0] + far[1] * far[1] + far[2] * far[2] >= (inner - eps) ** 2
+        pos = a + np.flatnonzero(meets)
         if len(pos) == 0:
             return none
         brk = np.flatnonzero(np.diff(pos) != 1)
@@ -227,6 +228,7 @@ class MapPartitioner:
             native = spacing.result()
         # A level is never denser than the map itself: the gap filling below needs the real spacing.
         self.levels = [(inner, outer, max(voxel, native), cells) for inner, outer, voxel, cells in built]
+        self._level_voxels = np.array([lv[2] for lv in self.levels], dtype=np.float32)
         self.spec = RangeImageSpec.beams(lidar, config.visibility_cols)
         self.spec = RangeImageSpec(self.spec.rows, self.spec.cols, self.spec.fov_down_deg, self.spec.fov_up_deg,
                                    lidar.range_min_m, min(lidar.range_max_m, config.radius_m),
@@ -242,26 +244,13 @@ class MapPartitioner:
 
     def submap(self, pose: np.ndarray) -> np.ndarray:
         """Visible map points around ``pose``, in the pose's local frame, float32 (M, 3)."""
-        T = np.asarray(pose).astype(np.float32)
-        R = T[:3, :3]
-        # Every step below is per point, so running it level by level and on ever smaller subsets gives the
-        # same numbers as running it on the whole crop (m_local = Rᵀ (m − t), DESIGN.md §1; float32 as
-        # geometry.to_local and projection.pixel_coordinates compute them).
-        levels = []
-        for inner, outer, voxel, cells in self.levels:
-            dx, dy, dz = cells.shell(pose[:3, 3], inner, outer)
-            local = [(dx * R[0, k] + dy * R[1, k]) + dz * R[2, k] for k in range(3)]
-            levels.append((local, voxel))
+        x, y, z, voxel = self._crop(pose)
         if not self.config.visibility:
-            local = np.column_stack([np.concatenate([lv[0][k] for lv in levels]) for k in range(3)]) \
-                if levels else np.zeros((0, 3), np.float32)
+            local = np.column_stack([x, y, z])
             r = np.linalg.norm(local, axis=1)
             keep = (r > self.lidar.range_min_m) & (r < min(self.lidar.range_max_m, self.config.radius_m))
             return local[keep]
-        kept = [self._visible_candidates(x, y, z, voxel) for (x, y, z), voxel in levels]
-        if not kept:
-            return np.zeros((0, 3), np.float32)
-        x, y, z, r, v, u, voxel = (np.concatenate([k[i] for k in kept]) for i in range(7))
+        x, y, z, r, v, u, voxel = self._visible_candidates(x, y, z, voxel)
         # One pass does both occlusion and sampling (see _visible_candidates); the nearest point per
         # (beam, column) wins.
         src, shift = self._fill_near_gaps(x, y, voxel)
@@ -281,11 +270,46 @@ class MapPartitioner:
             out[turned] = np.column_stack([c * p[:, 0] - s_ * p[:, 1], s_ * p[:, 0] + c * p[:, 1], p[:, 2]])
         return out
 
-    def _visible_candidates(self, x: np.ndarray, y: np.ndarray, z: np.ndarray, voxel: float):
-        """Points of one level that may stand for a beam: inside the image's range and FOV, and within a
-        narrow band around the elevation of the nearest beam (so grazing floors are not sampled at the
-        bottom of the footprint), widened to half the angle between neighbouring map points (so a wall has
-        no gaps that would let what lies behind it through).
+    def _crop(self, pose: np.ndarray):
+        """The crop around ``pose`` in its local frame, m_local = Rᵀ (m − t) (DESIGN.md §1), as float32 rows
+        (x, y, z), with each point's level voxel: level after level, each in its cells' storage order.
+
+        Every step is per point and in the float32 arithmetic of geometry.to_local, so gathering all levels
+        at once, and only the shell's points, gives the numbers a crop of each whole level would."""
+        centre = np.asarray(pose[:3, 3], dtype=np.float64)
+        slices, ends, total = [], [], 0
+        for inner, outer, _, cells in self.levels:
+            run_s, run_e = cells.runs(centre, outer, inner)
+            slices.append((cells.xyz, run_s.tolist(), run_e.tolist()))
+            total += int(np.sum(run_e - run_s))
+            ends.append(total)
+        c = centre.astype(np.float32)[:, None]
+        d = np.empty((3, total), np.float32)
+        at = 0
+        for xyz, starts, stops in slices:
+            for s, e in zip(starts, stops):  # gather and centre in one pass
+                np.subtract(xyz[:, s:e], c, out=d[:, at:at + e - s])
+                at += e - s
+        d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+        within = np.empty(total, dtype=bool)
+        begin = 0
+        for (inner, outer, _, _), end in zip(self.levels, ends):
+            np.less(d2[begin:end], outer * outer, out=within[begin:end])
+            if inner > 0:  # d2 ≥ 0 always holds: one pass less for the innermost level
+                within[begin:end] &= d2[begin:end] >= inner * inner
+            begin = end
+        keep = np.flatnonzero(within)
+        dx, dy, dz = d[0].take(keep), d[1].take(keep), d[2].take(keep)
+        voxel = self._level_voxels.take(np.searchsorted(np.asarray(ends), keep, side="right"))
+        R = np.asarray(pose).astype(np.float32)[:3, :3]
+        x, y, z = ((dx * R[0, k] + dy * R[1, k]) + dz * R[2, k] for k in range(3))
+        return x, y, z, voxel
+
+    def _visible_candidates(self, x: np.ndarray, y: np.ndarray, z: np.ndarray, voxel: np.ndarray):
+        """Points that may stand for a beam: inside the image's range and FOV, and within a narrow band
+        around the elevation of the nearest beam (so grazing floors are not sampled at the bottom of the
+        footprint), widened to half the angle between neighbouring map points (so a wall has no gaps that
+        would let what lies behind it through).
 
         Returns (x, y, z, r, v, u, voxel) of those points, in input order. The formulas are those of
         projection.pixel_coordinates, step for step, so that every number is the same."""
@@ -302,15 +326,14 @@ class MapPartitioner:
             else:
                 v = nearest_row(pitch, spec.row_elevations_deg)
             gap = np.abs(pitch - self.row_elevations[v])
-            half_voxel = 0.5 * np.full(1, voxel, dtype=np.float32)
-            spread = (half_voxel / np.maximum(r, 1e-3)) * _RAD2DEG_F32
+            spread = (0.5 * voxel / np.maximum(r, 1e-3)) * _RAD2DEG_F32
         tol = np.clip(spread, self.config.band_deg, self.half_spacing_deg)
         ok = np.flatnonzero(inside & (gap <= tol))
-        x, y, z, r, v = x[ok], y[ok], z[ok], r[ok], v[ok]
+        x, y, z, r, v, voxel = x.take(ok), y.take(ok), z.take(ok), r.take(ok), v.take(ok), voxel.take(ok)
         with np.errstate(invalid="ignore", divide="ignore"):
             yaw = np.arctan2(y, x)
         u = np.floor(0.5 * (1.0 - yaw / np.pi) * spec.cols).astype(np.int64) % spec.cols
-        return x, y, z, r, v, u, np.full(len(ok), voxel, dtype=np.float32)
+        return x, y, z, r, v, u, voxel
 
     def _fill_near_gaps(self, x: np.ndarray, y: np.ndarray, voxel: np.ndarray):
         """Near the sensor the map's points lie further apart in azimuth than a column is wide; let each such
