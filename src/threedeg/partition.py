@@ -212,20 +212,38 @@ class MapPartitioner:
         self.lidar = lidar
         pts = np.asarray(map_points, dtype=np.float32)[:, :3]
         rows = np.ascontiguousarray(pts.T)
-        with ThreadPoolExecutor(1) as ex:
-            # The k-d tree of the spacing measure is built without the GIL: it runs beside the thinning.
+        shells, inner = [], 0.0  # (inner, outer, voxel) of each level in use
+        for outer, voxel in config.levels:
+            outer = min(outer, config.radius_m)
+            if outer <= inner:
+                break
+            shells.append((inner, outer, voxel))
+            inner = outer
+        # A level nested in the one before is thinned from that one's output (see _nested): such levels form a
+        # chain; chains are independent of each other.
+        chains: list[list[int]] = []
+        for i, (_, _, voxel) in enumerate(shells):
+            if i and _nested(voxel, shells[i - 1][2]):
+                chains[-1].append(i)
+            else:
+                chains.append([i])
+
+        def thin_chain(levels: list[int]) -> list[CellIndex]:
+            out, source = [], rows
+            for i in levels:
+                voxel, outer = shells[i][2], shells[i][1]
+                source = source if voxel <= 0 else source.take(_first_per_voxel(*source, voxel), axis=1)
+                out.append(CellIndex(source, max(1.0, outer / 2), rows=True))
+            return out
+
+        # numpy sorts and gathers, and the spacing measure's k-d tree build, run without the GIL: the chains
+        # and the spacing run side by side.
+        with ThreadPoolExecutor(1 + len(chains)) as ex:
             spacing = ex.submit(map_point_spacing, pts)
-            built = []  # (inner, outer, cell index)
-            inner, prev = 0.0, None  # prev: (voxel, rows) of the level thinned last
-            for outer, voxel in config.levels:
-                outer = min(outer, config.radius_m)
-                if outer <= inner:
-                    break
-                source = prev[1] if prev is not None and _nested(voxel, prev[0]) else rows
-                level = source if voxel <= 0 else source.take(_first_per_voxel(*source, voxel), axis=1)
-                built.append((inner, outer, voxel, CellIndex(level, max(1.0, outer / 2), rows=True)))
-                inner, prev = outer, (voxel, level)
+            jobs = [ex.submit(thin_chain, chain) for chain in chains]
+            cells = {i: c for chain, job in zip(chains, jobs) for i, c in zip(chain, job.result())}
             native = spacing.result()
+        built = [(inner, outer, voxel, cells[i]) for i, (inner, outer, voxel) in enumerate(shells)]
         # A level is never denser than the map itself: the gap filling below needs the real spacing.
         self.levels = [(inner, outer, max(voxel, native), cells) for inner, outer, voxel, cells in built]
         self._level_voxels = np.array([lv[2] for lv in self.levels], dtype=np.float32)
@@ -300,7 +318,8 @@ class MapPartitioner:
             begin = end
         keep = np.flatnonzero(within)
         dx, dy, dz = d[0].take(keep), d[1].take(keep), d[2].take(keep)
-        voxel = self._level_voxels.take(np.searchsorted(np.asarray(ends), keep, side="right"))
+        # keep ascends, so each level's points are one run of it.
+        voxel = np.repeat(self._level_voxels, np.diff(np.searchsorted(keep, [0, *ends])))
         R = np.asarray(pose).astype(np.float32)[:3, :3]
         x, y, z = ((dx * R[0, k] + dy * R[1, k]) + dz * R[2, k] for k in range(3))
         return x, y, z, voxel
