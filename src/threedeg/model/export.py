@@ -154,16 +154,31 @@ def _export_onnx(model: ThreeDEG, spec: RangeImageSpec, folder: Path, ort) -> di
         diffs[path.name] = _check(ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]),
                                   {"w_query": w, "w_candidate": w.flip(0)}, [cs.numpy()], path.name)
     if model.classifier is not None:
-        path = folder / "classifier.onnx"
-        probs_net = ClassifierProbs(model.classifier)
-        torch.onnx.export(probs_net, (q,), str(path), input_names=["q"], output_names=["probs"],
-                          dynamic_axes={"q": {0: "batch"}, "probs": {0: "batch"}}, opset_version=OPSET,
-                          dynamo=False)
-        with torch.no_grad():
-            p = probs_net(q)
-        diffs[path.name] = _check(ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]),
-                                  {"q": q}, [p.numpy()], path.name)
+        diffs["classifier.onnx"] = _export_classifier(model.classifier, q, folder, ort)
     return diffs
+
+
+def _export_classifier(classifier, q: torch.Tensor, folder: Path, ort) -> float:
+    path = folder / "classifier.onnx"
+    probs_net = ClassifierProbs(classifier.eval().cpu())
+    torch.onnx.export(probs_net, (q,), str(path), input_names=["q"], output_names=["probs"],
+                      dynamic_axes={"q": {0: "batch"}, "probs": {0: "batch"}}, opset_version=OPSET,
+                      dynamo=False)
+    with torch.no_grad():
+        p = probs_net(q)
+    return _check(ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]), {"q": q}, [p.numpy()],
+                  path.name)
+
+
+def export_classifier_onnx(classifier, q_dim: int, folder: Path) -> float:
+    """Export classifier.onnx alone into `folder` (for a re-fitted classifier on an unchanged descriptor);
+    returns its max |ONNX − torch| on random unit q (checked ≤ ONNX_TOLERANCE)."""
+    import onnxruntime as ort
+
+    q = torch.nn.functional.normalize(torch.randn(3, q_dim, generator=torch.Generator().manual_seed(0)), dim=-1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
+        return _export_classifier(classifier, q, Path(folder), ort)
 
 
 def write_manifest(folder: Path, config: dict) -> dict:

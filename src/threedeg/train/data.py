@@ -1,12 +1,14 @@
 """Training data: the range images of a sequence folder, computed once and cached.
 
 For each sequence: the query scans (images, poses, labels) and the map submaps at the map trajectory's
-poses (threedeg.partition, as the database does at query time), with the label of the nearest scan.
-Positives are then drawn from both, so the network learns to match a live scan against a submap.
+poses (threedeg.partition, as the database does at query time), with their labels: map_labels.csv when the
+folder has one (the simulator labels every place from the world's topology), else the label of the nearest
+scan. Positives are then drawn from both, so the network learns to match a live scan against a submap.
 """
 
 from __future__ import annotations
 
+import csv
 import hashlib
 import json
 from dataclasses import dataclass
@@ -80,6 +82,34 @@ def _cache_key(root: Path, spec: RangeImageSpec) -> str:
     return h.hexdigest()[:20]
 
 
+def read_map_labels(root: Path, n_places: int) -> np.ndarray | None:
+    """map_labels.csv (``place,label``) as indices into CLASSES, or None when the folder has none.
+
+    Why not the nearest scan's label: queries do not cover the whole map, and on the simulated worlds the
+    nearest scan's label disagreed with the place's own label on 2–5 % of places (mine-0: 27 of 619).
+    """
+    path = Path(root) / "map_labels.csv"
+    if not path.exists():
+        return None
+    try:
+        rows = [r for r in csv.reader(path.read_text().splitlines()) if r]
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read labels ({exc})") from None
+    if rows and rows[0][0].strip().lower() == "place":
+        rows = rows[1:]
+    labels = {}
+    for k, row in enumerate(rows, 2):
+        if len(row) != 2 or row[1].strip() not in CLASSES:
+            raise InputError(f"{path}:{k}: expected 'place,label' with label in {'/'.join(CLASSES)}")
+        try:
+            labels[int(row[0])] = CLASSES.index(row[1].strip())
+        except ValueError:
+            raise InputError(f"{path}:{k}: place index is not an integer") from None
+    if sorted(labels) != list(range(n_places)):
+        raise InputError(f"{path}: labels cover {len(labels)} places of the {n_places} in map_trajectory.tum")
+    return np.array([labels[i] for i in range(n_places)], np.int64)
+
+
 def load_sequence_images(root: Path, spec: RangeImageSpec, cache_dir: Path | None = None,
                          workers: int = 2) -> SequenceImages:
     """Images of one sequence (from the cache when present). No pickle anywhere."""
@@ -90,8 +120,13 @@ def load_sequence_images(root: Path, spec: RangeImageSpec, cache_dir: Path | Non
         cache = Path(cache_dir) / f"{root.name}-{_cache_key(root, spec)}.npz"
         if cache.exists():
             with np.load(cache, allow_pickle=False) as z:
-                return SequenceImages(root.name, *(z[k] for k in ("scan_images", "scan_poses", "scan_labels",
-                                                                  "map_images", "map_poses", "map_labels")))
+                out = SequenceImages(root.name, *(z[k] for k in ("scan_images", "scan_poses", "scan_labels",
+                                                                 "map_images", "map_poses", "map_labels")))
+            # Labels are read fresh (cheap): a relabelled map_labels.csv needs no new images.
+            place_labels = read_map_labels(root, len(out.map_poses))
+            if place_labels is not None:
+                out.map_labels = place_labels
+            return out
     scan_images = np.stack([project(seq.scan(i).finite().xyz, spec) for i in range(len(seq))])
     scan_poses = seq.scan_poses.poses
     if seq.labels is not None:
@@ -101,9 +136,10 @@ def load_sequence_images(root: Path, spec: RangeImageSpec, cache_dir: Path | Non
     part = MapPartitioner(seq.map.xyz, seq.lidar, PartitionConfig(workers=workers))
     map_poses = seq.map_trajectory.poses
     map_images = np.stack([project(s, spec) for s in part.submaps(map_poses)])
-    # A submap takes the label of the nearest scan (labels come with scans only).
-    _, nearest = cKDTree(scan_poses[:, :3, 3]).query(map_poses[:, :3, 3])
-    map_labels = scan_labels[nearest]
+    map_labels = read_map_labels(root, len(map_poses))
+    if map_labels is None:  # no place labels: a submap takes the label of the nearest scan
+        _, nearest = cKDTree(scan_poses[:, :3, 3]).query(map_poses[:, :3, 3])
+        map_labels = scan_labels[nearest]
     out = SequenceImages(root.name, scan_images.astype(np.float32), scan_poses, scan_labels,
                          map_images.astype(np.float32), map_poses, map_labels)
     if cache is not None:

@@ -2,6 +2,7 @@
 
     python -m threedeg.train.recipe data DATA_DIR          # simulate the worlds (skips existing folders)
     python -m threedeg.train.recipe train DATA_DIR OUT --variant 3deg-eq
+    python -m threedeg.train.recipe classifier DATA_DIR MODEL_DIR --out OUT   # re-fit the classifier alone
 
 Validation worlds are never trained on: other seeds of the procedural presets (new layouts) and a real
 mine mesh (GM-KUM) that no training world comes from.
@@ -102,6 +103,14 @@ def main(argv=None):
     t.add_argument("--resume", action="store_true")
     t.add_argument("--oreos-out", type=Path, default=None, help="3deg: also export its stage 1 as oreos here")
     t.add_argument("--cache", type=Path, default=None, help="range-image cache shared between runs")
+    c = sub.add_parser("classifier", help="re-fit the classifier of a model on frozen q (threedeg.train.classifier)")
+    c.add_argument("data", type=Path)
+    c.add_argument("model", type=Path)
+    c.add_argument("--out", type=Path, default=None, help="model folder to write (default: MODEL in place)")
+    c.add_argument("--steps", type=int, default=None)
+    c.add_argument("--hidden", type=int, default=None)
+    c.add_argument("--seed", type=int, default=None)
+    c.add_argument("--cache", type=Path, default=None, help="range-image cache shared between runs")
     sh = sub.add_parser("ship", help="copy a trained model folder into the package as the default")
     sh.add_argument("model", type=Path)
     sh.add_argument("--why", type=Path, required=True, help="Markdown: why this variant ships (measured)")
@@ -113,6 +122,16 @@ def main(argv=None):
         simulate_all(a.data, TRAIN_WORLDS + VAL_WORLDS)
         return 0
     from dataclasses import replace
+
+    if a.cmd == "classifier":
+        from threedeg.train.classifier import ClassifierFitConfig, refit_classifier
+
+        over = {"steps": a.steps, "hidden": a.hidden, "seed": a.seed}
+        ccfg = replace(ClassifierFitConfig(), **{k: v for k, v in over.items() if v is not None})
+        train = [a.data / n for n, _, _ in TRAIN_WORLDS if (a.data / n / "meta.json").exists()]
+        val = [a.data / n for n, _, _ in VAL_WORLDS if (a.data / n / "meta.json").exists()]
+        refit_classifier(a.model, train, a.out or a.model, val, ccfg, cache_dir=a.cache)
+        return 0
 
     from threedeg.train.command import run_training
     from threedeg.train.loop import TrainConfig

@@ -1,0 +1,147 @@
+"""Classifier re-fit on frozen q (threedeg.train.classifier): place labels from map_labels.csv, the head's
+training lowers its loss, the written model folder loads with only the classifier changed, bad input."""
+
+import json
+import shutil
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from threedeg.errors import InputError  # noqa: E402
+from threedeg.model.config import CLASSES, default_spec  # noqa: E402
+from threedeg.model.export import load_model_folder  # noqa: E402
+from threedeg.model.losses import multiclass_hinge_loss  # noqa: E402
+from threedeg.model.runtime import DescriptorModel, sha256_file  # noqa: E402
+from threedeg.train.classifier import (  # noqa: E402
+    ClassifierFitConfig,
+    confusion,
+    describe_sequences,
+    fit_classifier,
+    refit_classifier,
+)
+from threedeg.train.command import run_training  # noqa: E402
+from threedeg.train.data import load_sequence_images, read_map_labels  # noqa: E402
+from threedeg.train.loop import TrainConfig  # noqa: E402
+from threedeg.train.synthetic import make_synthetic_sequence  # noqa: E402
+
+COLS = 90
+QUIET = {"log": lambda s: None}
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cls")
+    seq = make_synthetic_sequence(root / "tunnel-c", seed=5, length=40.0)
+    # Place labels of the map poses (as the simulator writes them): the label of the nearest scan, except
+    # the first place, marked "turn" so that the file, not the nearest-scan rule, is seen to be used.
+    imgs = load_sequence_images(seq, default_spec("vlp16", COLS))
+    labels = [CLASSES[k] for k in imgs.map_labels]
+    labels[0] = "turn" if labels[0] != "turn" else "straight"
+    (seq / "map_labels.csv").write_text("place,label\n" + "".join(f"{i},{lab}\n" for i, lab in enumerate(labels)))
+    return seq, labels
+
+
+@pytest.fixture(scope="module")
+def model_dir(world, tmp_path_factory):
+    out = tmp_path_factory.mktemp("models") / "eq"
+    cfg = TrainConfig(epochs=1, epochs_stage2=1, triplets_per_epoch=64, batch=16, threads=1)
+    run_training([world[0]], out, "3deg-eq", config=cfg, cols=COLS, progress=False, **QUIET)
+    return out
+
+
+def test_map_labels_come_from_map_labels_csv_with_and_without_cache(world, tmp_path):
+    seq, labels = world
+    want = np.array([CLASSES.index(x) for x in labels])
+    spec = default_spec("vlp16", COLS)
+    assert np.array_equal(load_sequence_images(seq, spec).map_labels, want)
+    cache = tmp_path / "cache"
+    load_sequence_images(seq, spec, cache)  # writes the cache
+    assert np.array_equal(load_sequence_images(seq, spec, cache).map_labels, want)  # read from it
+    assert read_map_labels(tmp_path, 3) is None  # no file: None (nearest-scan rule)
+
+
+def test_bad_map_labels_name_the_file(tmp_path):
+    (tmp_path / "map_labels.csv").write_text("place,label\n0,straight\n1,crossroads\n")
+    with pytest.raises(InputError, match=r"map_labels\.csv:3"):
+        read_map_labels(tmp_path, 2)
+    (tmp_path / "map_labels.csv").write_text("place,label\n0,straight\n")
+    with pytest.raises(InputError, match="cover 1 places of the 2"):
+        read_map_labels(tmp_path, 2)
+
+
+def test_fit_lowers_the_hinge_loss_on_separable_q():
+    # Three clusters on the unit sphere; the fitted head must separate them (a real optimisation, not a stub).
+    from threedeg.model.config import NetConfig
+    from threedeg.model.networks import Classifier
+
+    rng = np.random.default_rng(0)
+    centres = rng.normal(size=(3, 64))
+    y = np.r_[np.zeros(200, int), np.ones(40, int), np.full(10, 2)]  # imbalanced, as in tunnels
+    q = centres[y] + 0.5 * rng.normal(size=(len(y), 64))
+    q = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32)
+    torch.manual_seed(0)
+    head = Classifier(NetConfig(variant="3deg"))
+    with torch.no_grad():
+        before = float(multiclass_hinge_loss(head(torch.from_numpy(q)), torch.from_numpy(y), 0.1))
+    curve = fit_classifier(head, q, y, ClassifierFitConfig(steps=300))
+    with torch.no_grad():
+        scores = head(torch.from_numpy(q))
+        after = float(multiclass_hinge_loss(scores, torch.from_numpy(y), 0.1))
+    assert len(curve) == 10 and curve[-1] < curve[0]
+    assert after < 0.5 * before, (before, after)
+    m = confusion(scores.argmax(1).numpy(), y)
+    assert np.all(np.diag(m) / m.sum(1) >= 0.9), m  # every class, the rare one too (balanced resampling)
+
+
+def test_refit_writes_a_model_with_only_the_classifier_changed(world, model_dir, tmp_path):
+    seq, _ = world
+    out = tmp_path / "refit"
+    cfg = ClassifierFitConfig(steps=400, hidden=32)
+    r = refit_classifier(model_dir, [seq], out, [seq], cfg, **QUIET)
+    m = DescriptorModel.load(out)
+    assert m.has_classifier and m.variant == "3deg-eq"
+    assert sha256_file(out / "descriptor.onnx") == sha256_file(model_dir / "descriptor.onnx")
+    assert sha256_file(out / "classifier.onnx") != sha256_file(model_dir / "classifier.onnx")
+    config = json.loads((out / "config.json").read_text())
+    assert config["net"]["cls_hidden"] == 32
+    assert config["training"]["classifier_refit"]["after"]["macro_recall"] == r["after"]["macro_recall"]
+    assert "Classifier re-fitted" in (out / "MODEL_CARD.md").read_text()
+    # The loss of the new head on the training q is lower than that of the head it replaces.
+    src = DescriptorModel.load(model_dir)
+    lq = describe_sequences(src, [load_sequence_images(seq, src.spec)])
+    ok = lq.labels >= 0
+    q, y = torch.from_numpy(lq.q[ok]), torch.from_numpy(lq.labels[ok])
+    old, _, _ = load_model_folder(model_dir)
+    new, _, _ = load_model_folder(out)
+    with torch.no_grad():
+        loss_old = float(multiclass_hinge_loss(old.classifier(q), y, cfg.label_smoothing))
+        loss_new = float(multiclass_hinge_loss(new.classifier(q), y, cfg.label_smoothing))
+        # The exported graph is the trained head: ONNX probabilities = softmax of the loaded weights' scores.
+        probs = m.describe(load_sequence_images(seq, m.spec).scan_images[:8]).class_probs
+        want = torch.softmax(new.classifier(torch.from_numpy(lq.q[:8])), -1).numpy()
+    assert loss_new < loss_old, (loss_old, loss_new)
+    assert np.allclose(probs, want, atol=1e-5)
+    assert r["loss_curve"][-1] < r["loss_curve"][0]
+    # In place: the same folder is replaced atomically and still loads.
+    inplace = tmp_path / "inplace"
+    shutil.copytree(model_dir, inplace)
+    refit_classifier(inplace, [seq], inplace, (), replace(cfg, steps=50), **QUIET)
+    assert DescriptorModel.load(inplace).has_classifier and (inplace / "checkpoint").is_dir()
+
+
+def test_refit_bad_input(world, model_dir, tmp_path):
+    seq, _ = world
+    with pytest.raises(InputError, match="not a model folder"):
+        refit_classifier(tmp_path / "nope", [seq], tmp_path / "o1", (), ClassifierFitConfig(steps=5), **QUIET)
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "x.txt").write_text("mine")
+    with pytest.raises(InputError, match="not empty"):
+        refit_classifier(model_dir, [seq], busy, (), ClassifierFitConfig(steps=5), **QUIET)
+    assert (busy / "x.txt").read_text() == "mine"
+    with pytest.raises(InputError, match="at least one"):
+        refit_classifier(model_dir, [], tmp_path / "o2", (), ClassifierFitConfig(steps=5), **QUIET)
+    assert not (tmp_path / "o2").exists()
