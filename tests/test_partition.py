@@ -243,3 +243,22 @@ def test_cell_ball_equals_brute_force(tiny_world):
         assert len(got) == len(want) > 0
         assert np.array_equal(got[np.lexsort(got.T)], want[np.lexsort(want.T)])
     assert len(cells.ball(pts.max(axis=0) + 100.0, 0.0, 5.0)) == 0
+
+
+def test_cell_ball_on_a_wide_wall_equals_brute_force():
+    """A map thin in x and wide in y, z: the cells within reach in x are most of the map, so the crop lists the
+    cube's cells instead; both ways keep exactly the brute-force shell."""
+    from threedeg.partition import CellIndex
+
+    rng = np.random.default_rng(4)
+    wall = np.column_stack([rng.uniform(0, 0.5, 60_000), rng.uniform(-50, 50, 60_000),
+                            rng.uniform(-50, 50, 60_000)]).astype(np.float32)
+    cells = CellIndex(wall, 2.5)
+    for centre in ((0.2, 3.0, -4.0), (1.0, -48.0, 49.0), (0.0, 10.0, 10.0)):
+        centre = np.asarray(centre)
+        for inner, outer in ((0.0, 5.0), (4.0, 9.0)):
+            got = cells.ball(centre, inner, outer)
+            d = np.linalg.norm(wall - centre.astype(np.float32), axis=1)
+            want = wall[(d >= inner) & (d < outer)]
+            assert len(got) == len(want) > 0
+            assert np.array_equal(got[np.lexsort(got.T)], want[np.lexsort(want.T)])

@@ -1,6 +1,6 @@
 """Map + trajectory → submaps in local frames (DESIGN.md §1, "partition").
 
-For each trajectory pose p_i = (R_i, t_i): crop the map to a radius around t_i (k-d tree), move the
+For each trajectory pose p_i = (R_i, t_i): crop the map to a radius around t_i (cells of points), move the
 crop into the pose's frame with the inverse transform m_local = R_iᵀ (m − t_i), and keep what a sensor
 there could see: points inside its vertical FOV and range, the nearest point per pixel of the sensor's
 own beam image. The submap's range image then looks like a live scan taken at p_i.
@@ -149,13 +149,24 @@ class CellIndex:
         if len(self.cells) == 0:
             return none
         c = np.asarray(centre, dtype=np.float64)
+        lo = np.floor((c - outer) / self.cell).astype(np.int64) - self.lo
+        hi = np.floor((c + outer) / self.cell).astype(np.int64) - self.lo
         # Cells are sorted x-major: those within reach in x are one range of the cell list; the distance test
-        # below drops the ones too far in y or z (cheaper than listing the cube's cells one by one).
-        kx = np.floor((c[0] + np.array([-outer, outer])) / self.cell).astype(np.int64) - self.lo[0]
-        a, b = np.searchsorted(self.cells, [kx[0] * self._stride, (kx[1] + 1) * self._stride])
-        if b <= a:
+        # below drops the ones too far in y or z (cheaper than listing the cube's cells one by one, unless the
+        # map is so wide in y and z that the slab holds many more cells than the cube).
+        a, b = np.searchsorted(self.cells, [lo[0] * self._stride, (hi[0] + 1) * self._stride])
+        lo, hi = np.maximum(lo, 0), np.minimum(hi, self.dims - 1)
+        if b <= a or np.any(hi < lo):
             return none
-        box_lo = self._box_lo[:, a:b]
+        if b - a <= 4 * int(np.prod(hi - lo + 1)):
+            pos = np.arange(a, b)
+            box_lo = self._box_lo[:, a:b]
+        else:
+            ix, iy, iz = np.meshgrid(*(np.arange(i, j + 1) for i, j in zip(lo, hi)), indexing="ij")
+            wanted = ((ix * self.dims[1] + iy) * self.dims[2] + iz).ravel()
+            pos = np.minimum(np.searchsorted(self.cells, wanted), len(self.cells) - 1)
+            pos = pos[self.cells[pos] == wanted]
+            box_lo = self._box_lo[:, pos]
         d_lo = box_lo - c[:, None]  # from the centre to each box's lower and upper faces
         d_hi = d_lo + self.cell
         near = np.maximum(np.maximum(d_lo, -d_hi), 0.0)
@@ -164,7 +175,7 @@ class CellIndex:
         meets = near[0] * near[0] + near[1] * near[1] + near[2] * near[2] <= (outer + eps) ** 2
         if inner - eps > 0:
             meets &= far[0] * far[0] + far[1] * far[1] + far[2] * far[2] >= (inner - eps) ** 2
-        pos = a + np.flatnonzero(meets)
+        pos = pos[meets]
         if len(pos) == 0:
             return none
         brk = np.flatnonzero(np.diff(pos) != 1)
@@ -232,7 +243,8 @@ class MapPartitioner:
             out, source = [], rows
             for i in levels:
                 voxel, outer = shells[i][2], shells[i][1]
-                source = source if voxel <= 0 else source.take(_first_per_voxel(*source, voxel), axis=1)
+                if voxel > 0 and source.shape[1]:
+                    source = source.take(_first_per_voxel(*source, voxel), axis=1)
                 out.append(CellIndex(source, max(1.0, outer / 2), rows=True))
             return out
 
