@@ -285,9 +285,11 @@ class PreparedScan:
 
 def prepare_scan(points: np.ndarray, config: RefineConfig = RefineConfig()) -> PreparedScan:
     """Downsample a cleaned sensor-frame scan and estimate its covariances (once per query)."""
-    pts = np.asarray(points, dtype=np.float64)[:, :3]
+    pts = np.asarray(points)[:, :3]
     if config.scan_max_range_m > 0:
-        pts = pts[np.einsum("ij,ij->i", pts, pts) <= config.scan_max_range_m ** 2]
+        keep = np.einsum("ij,ij->i", pts, pts) <= config.scan_max_range_m ** 2
+        pts = pts if keep.all() else np.compress(keep, pts, axis=0)
+    pts = np.ascontiguousarray(pts, dtype=np.float64)
     cloud, tree = small_gicp.preprocess_points(pts, config.scan_voxel_m, config.covariance_neighbors,
                                                config.num_threads)
     return PreparedScan(cloud, tree)
