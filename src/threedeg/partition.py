@@ -22,6 +22,8 @@ from threedeg.projection import RangeImageSpec, nearest_per_pixel, nearest_row
 # np.degrees on float32 is x * (180f / πf) (numpy's npy_rad2degf), but runs a slow scalar loop (117 µs vs
 # 10 µs per 100k values, measured): the same product, written out, gives the same bits.
 _RAD2DEG_F32 = np.float32(180.0) / np.float32(np.pi)
+# Slack of the float32 pre-test of the beam band, far above its rounding error (~1e-5°).
+_BAND_MARGIN_DEG = 1e-3
 
 
 @dataclass(frozen=True)
@@ -51,14 +53,32 @@ def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
 def _first_per_voxel(x: np.ndarray, y: np.ndarray, z: np.ndarray, voxel_m: float) -> np.ndarray:
     """Ascending indices of the first point in each voxel of size ``voxel_m``. Works on coordinate rows: the
     min/max over the 3-wide axis of an (N, 3) key array cost 14 ms each for 785k points, on rows 0.7 ms."""
-    kx, ky, kz = (np.floor(a / voxel_m).astype(np.int64) for a in (x, y, z))
-    for k in (kx, ky, kz):
-        k -= k.min()
-    dims = [int(k.max()) + 1 for k in (kx, ky, kz)]
-    order, flat = _stable_order((kx * dims[1] + ky) * dims[2] + kz)
+    flat = _flat_keys(x, y, z, voxel_m)[0]
+    order, flat = _stable_order(flat)
     # Stable: the first point of a voxel comes first in its run.
     first = order.take(np.concatenate([[0], np.flatnonzero(flat[1:] != flat[:-1]) + 1]))
     return np.sort(first)
+
+
+def _flat_keys(x: np.ndarray, y: np.ndarray, z: np.ndarray, size_m: float):
+    """Flat int64 key of each point's cube of side ``size_m`` (x-major), the lowest cube (3,) and the grid's
+    dims (3,). Built in place: a map's worth of int64 temporaries is what bounds the preparation's memory."""
+    keys = []
+    for a in (x, y, z):
+        k = np.floor(a / size_m).astype(np.int64)
+        keys.append(k)
+    lo = np.array([k.min() for k in keys]) if len(x) else np.zeros(3, np.int64)
+    for k, m in zip(keys, lo):
+        k -= m
+    dims = np.array([k.max() + 1 for k in keys]) if len(x) else np.ones(3, np.int64)
+    flat, ky, kz = keys
+    del keys
+    flat *= dims[1]
+    flat += ky
+    del ky
+    flat *= dims[2]
+    flat += kz
+    return flat, lo, dims
 
 
 def _stable_order(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -70,9 +90,12 @@ def _stable_order(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if n == 0 or int(keys.max()) >= 1 << (63 - bits):
         order = np.argsort(keys, kind="stable")
         return order, keys.take(order)
-    packed = (keys << bits) | np.arange(n)
+    packed = np.left_shift(keys, bits)
+    packed |= np.arange(n)
     packed.sort()
-    return packed & ((1 << bits) - 1), packed >> bits
+    keys_sorted = packed >> bits
+    packed &= (1 << bits) - 1
+    return packed, keys_sorted
 
 
 def _nested(coarse_m: float, fine_m: float) -> bool:
@@ -116,13 +139,10 @@ class CellIndex:
         xyz = np.asarray(points) if rows else np.asarray(points).T
         self.cell = float(cell_m)
         n = xyz.shape[1]
-        keys = [np.floor(a / self.cell).astype(np.int64) for a in xyz[:3]]
-        self.lo = np.array([k.min() for k in keys]) if n else np.zeros(3, np.int64)
-        for k, lo in zip(keys, self.lo):
-            k -= lo
-        self.dims = np.array([k.max() + 1 for k in keys]) if n else np.ones(3, np.int64)
-        order, flat = _stable_order((keys[0] * self.dims[1] + keys[1]) * self.dims[2] + keys[2])
+        flat, self.lo, self.dims = _flat_keys(xyz[0], xyz[1], xyz[2], self.cell)
+        order, flat = _stable_order(flat)
         self.xyz = np.ascontiguousarray(xyz[:3].take(order, axis=1))  # (3, N): rows x, y, z, cell by cell
+        del order
         first = np.flatnonzero(flat[1:] != flat[:-1]) + 1
         self.starts = np.concatenate([[0], first]).astype(np.int64) if n else first.astype(np.int64)
         self.cells = flat[self.starts]
@@ -134,7 +154,7 @@ class CellIndex:
                                   self.cells % self.dims[2]]) + self.lo[:, None]) * self.cell
         # A point's cell comes from float32 arithmetic: it may stick out of its cell's box by a few ulps of its
         # coordinates (~6e-8 relative); the cells a crop skips stay this far clear of the shell.
-        self.margin = 0.01 + 1e-6 * (float(np.abs(xyz[:3]).max()) if n else 0.0)
+        self.margin = 0.01 + 1e-6 * (max(float(-xyz[:3].min()), float(xyz[:3].max())) if n else 0.0)
 
     @property
     def points(self) -> np.ndarray:
@@ -248,9 +268,10 @@ class MapPartitioner:
                 out.append(CellIndex(source, max(1.0, outer / 2), rows=True))
             return out
 
-        # numpy sorts and gathers, and the spacing measure's k-d tree build, run without the GIL: the chains
-        # and the spacing run side by side.
-        with ThreadPoolExecutor(1 + len(chains)) as ex:
+        # numpy sorts and gathers, and the spacing measure's k-d tree build, run without the GIL: two threads
+        # share the spacing and the chains. (One thread per chain was slower overall, by the page faults and
+        # cache misses of its larger working set, and peaked 30 MB higher on the bench world.)
+        with ThreadPoolExecutor(2) as ex:
             spacing = ex.submit(map_point_spacing, pts)
             jobs = [ex.submit(thin_chain, chain) for chain in chains]
             cells = {i: c for chain, job in zip(chains, jobs) for i, c in zip(chain, job.result())}
@@ -350,17 +371,26 @@ class MapPartitioner:
             pitch = np.arcsin(np.clip(z / r, -1.0, 1.0)) * _RAD2DEG_F32
             inside = (r > spec.range_min_m) & (r < spec.range_max_m)
             inside &= (pitch >= spec.fov_down_deg) & (pitch <= spec.fov_up_deg)
-            if self._even_rows is not None:  # projection.nearest_row's arithmetic, without its per-call checks
-                top, step = self._even_rows
-                v = np.rint((top - pitch) / step).astype(np.int64)
-                np.clip(v, 0, len(self.row_elevations) - 1, out=v)
-            else:
-                v = nearest_row(pitch, spec.row_elevations_deg)
-            gap = np.abs(pitch - self.row_elevations[v])
             spread = (0.5 * voxel / np.maximum(r, 1e-3)) * _RAD2DEG_F32
         tol = np.clip(spread, self.config.band_deg, self.half_spacing_deg)
-        ok = np.flatnonzero(inside & (gap <= tol))
-        x, y, z, r, v, voxel = x.take(ok), y.take(ok), z.take(ok), r.take(ok), v.take(ok), voxel.take(ok)
+        if self._even_rows is not None:
+            # Evenly spaced beams: a float32 estimate of the distance to the nearest beam (off by ~1e-5°) keeps
+            # every point the exact float64 test below can keep, and about a third of the others; the exact
+            # test (projection.nearest_row's arithmetic) then runs on those only.
+            top, step = self._even_rows
+            q = (np.float32(top) - pitch) / np.float32(step)
+            near_beam = np.abs(q - np.rint(q)) * np.float32(step)
+            cand = np.flatnonzero(inside & (near_beam <= tol + _BAND_MARGIN_DEG))
+            pitch_c = pitch.take(cand)
+            v = np.rint((top - pitch_c) / step).astype(np.int64)
+            np.clip(v, 0, len(self.row_elevations) - 1, out=v)
+            keep = np.flatnonzero(np.abs(pitch_c - self.row_elevations[v]) <= tol.take(cand))
+            ok, v = cand.take(keep), v.take(keep)
+        else:
+            v = nearest_row(pitch, spec.row_elevations_deg)
+            ok = np.flatnonzero(inside & (np.abs(pitch - self.row_elevations[v]) <= tol))
+            v = v.take(ok)
+        x, y, z, r, voxel = x.take(ok), y.take(ok), z.take(ok), r.take(ok), voxel.take(ok)
         with np.errstate(invalid="ignore", divide="ignore"):
             yaw = np.arctan2(y, x)
         u = np.floor(0.5 * (1.0 - yaw / np.pi) * spec.cols).astype(np.int64) % spec.cols
