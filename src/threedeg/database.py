@@ -50,8 +50,8 @@ _ARRAYS = ("poses", "place_ids", "q", "w", "classes", "map_points", "floor_heigh
 class DatabaseConfig:
     partition: PartitionConfig = field(default_factory=PartitionConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
-    # Images per onnxruntime call while building: 16 holds ~50 MB of activations (64: ~200 MB) and costs no
-    # more per image (1.6 vs 1.9 ms of CPU, one thread, measured).
+    # Places per describe() call while building (the runtime runs them one image per onnxruntime call): the
+    # workers cut at most three batches ahead of the description, so few images wait in memory.
     batch_size: int = 16
     spacing_m: float = 0.0  # keep trajectory poses at least this far apart (0: all)
     # The model's image must cover at least this share of the scan LiDAR's vertical FOV, else refuse.
