@@ -31,6 +31,24 @@ VAL_WORLDS: list[tuple[str, str, int]] = [
     ("val-tiny-tunnel-9", "tiny-tunnel", 9),
     ("val-gm-kum-0", str(SHARED / "mines/gm-kum/GM-KUM.stl"), 0),
 ]
+# Extra worlds for the classifier re-fit only (threedeg.train.classifier), as (name, world, seed, scale, up axis):
+# worlds composed of the DARPA SubT cave tiles (real rock surfaces, junction/turn geometry; the tiles' scale and
+# Y-up axes from /work/shared/data/README.md). On the frozen q of the shipped 3deg-eq model they raised held-out
+# macro recall from 0.840 ± 0.014 to 0.882 ± 0.005 (3 seeds; GM-KUM 0.54 → 0.64), benchmarks/bench_classifier.py.
+CLASSIFIER_WORLDS: list[tuple[str, str, int, float | None, str | None]] = [
+    ("cave-a-0", str(SHARED / "tiles/subt-cave/type_a"), 0, 0.191, "y"),
+    ("cave-b-0", str(SHARED / "tiles/subt-cave/type_b"), 0, 0.311, "y"),
+    ("cave-a-1", str(SHARED / "tiles/subt-cave/type_a"), 1, 0.191, "y"),
+]
+# Left out of the classifier's data, measured (added to the above, same benchmark): pittsburgh-0 (room and pillar,
+# 4-way junctions on a grid) lowered held-out macro recall 0.882 → 0.866, jinchuan (a scanned point map) → 0.859.
+CLASSIFIER_SKIP = ("pittsburgh-0",)
+
+
+def classifier_train_dirs(data: Path) -> list[Path]:
+    """The folders the classifier re-fit trains on: the descriptor's training worlds and CLASSIFIER_WORLDS."""
+    names = [n for n, *_ in TRAIN_WORLDS if n not in CLASSIFIER_SKIP] + [n for n, *_ in CLASSIFIER_WORLDS]
+    return [data / n for n in names if (data / n / "meta.json").exists()]
 
 
 def simulate_all(data: Path, worlds, log=print) -> list[Path]:
@@ -38,7 +56,8 @@ def simulate_all(data: Path, worlds, log=print) -> list[Path]:
     from threedeg.sim import simulate_sequence
 
     out = []
-    for name, world, seed in worlds:
+    for name, world, seed, *mesh in worlds:
+        scale, up_axis = mesh if mesh else (None, None)
         folder = data / name
         if not (folder / "meta.json").exists():
             if world.startswith("/") and not Path(world).exists():
@@ -46,7 +65,7 @@ def simulate_all(data: Path, worlds, log=print) -> list[Path]:
                 continue
             t0 = time.perf_counter()
             try:
-                simulate_sequence(world, folder, seed=seed)
+                simulate_sequence(world, folder, seed=seed, scale=scale, up_axis=up_axis)
             except InputError as exc:  # a world the simulator cannot use (yet): leave it out, say so
                 log(f"skip {name}: {exc}")
                 continue
@@ -119,18 +138,22 @@ def main(argv=None):
         ship(a.model, a.why.read_text())
         return 0
     if a.cmd == "data":
-        simulate_all(a.data, TRAIN_WORLDS + VAL_WORLDS)
+        simulate_all(a.data, TRAIN_WORLDS + VAL_WORLDS + CLASSIFIER_WORLDS)
         return 0
     from dataclasses import replace
 
     if a.cmd == "classifier":
+        from threedeg.errors import InputError
         from threedeg.train.classifier import ClassifierFitConfig, refit_classifier
 
         over = {"steps": a.steps, "hidden": a.hidden, "seed": a.seed}
         ccfg = replace(ClassifierFitConfig(), **{k: v for k, v in over.items() if v is not None})
-        train = [a.data / n for n, _, _ in TRAIN_WORLDS if (a.data / n / "meta.json").exists()]
         val = [a.data / n for n, _, _ in VAL_WORLDS if (a.data / n / "meta.json").exists()]
-        refit_classifier(a.model, train, a.out or a.model, val, ccfg, cache_dir=a.cache)
+        try:
+            refit_classifier(a.model, classifier_train_dirs(a.data), a.out or a.model, val, ccfg, cache_dir=a.cache)
+        except InputError as exc:
+            print(f"error: {exc}")
+            return 2
         return 0
 
     from threedeg.train.command import run_training

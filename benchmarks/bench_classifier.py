@@ -1,0 +1,163 @@
+"""Classifier benchmark: the straight / junction / turn head of a model, re-fitted on frozen q.
+
+    python benchmarks/bench_classifier.py --data DATA --model MODEL_DIR [--also DIR ...] [--sweep] [--seeds 3]
+
+q of every scan and map place is computed once with the model's exported descriptor (onnxruntime, 1 thread);
+heads are then fitted on it with threedeg.train.classifier.fit_classifier (class-balanced batches, label
+smoothing, multi-class hinge) and scored on the held-out worlds' scans (threedeg.train.recipe.VAL_WORLDS).
+Printed: the model's own classifier; the re-fit on the descriptor's training worlds alone and with the
+classifier's extra worlds (recipe.CLASSIFIER_WORLDS), each over several seeds (mean ± std of macro recall,
+per class, per world) with confusion matrices; each --also folder added on its own; with --sweep, a
+one-factor-at-a-time sweep of the head's settings (on the training worlds alone).
+Held-out figures are the only ones here: choosing settings by them would overfit the held-out set, so the
+shipped settings are ClassifierFitConfig's defaults (the paper's recipe, not tuned on these worlds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np
+
+from threedeg.model.config import CLASSES
+from threedeg.model.runtime import DescriptorModel
+from threedeg.train.classifier import (
+    ClassifierFitConfig,
+    classifier_probs,
+    describe_sequences,
+    fit_classifier,
+    scores_summary,
+)
+from threedeg.train.data import load_sequence_images
+from threedeg.train.recipe import CLASSIFIER_SKIP, CLASSIFIER_WORLDS, TRAIN_WORLDS, VAL_WORLDS
+
+
+def fit_and_score(train, val, cfg: ClassifierFitConfig, seeds) -> dict:
+    import torch
+
+    from threedeg.model.config import NetConfig
+    from threedeg.model.networks import Classifier
+
+    fit_on = train if cfg.use_map_places else train.scans()
+    runs = []
+    for seed in seeds:
+        c = replace(cfg, seed=seed)
+        torch.manual_seed(seed)
+        head = Classifier(replace(NetConfig(variant="3deg"), q_dim=train.q.shape[1], cls_hidden=c.hidden))
+        t0 = time.perf_counter()
+        fit_classifier(head, fit_on.q, fit_on.labels, c)
+        seconds = time.perf_counter() - t0
+        probs = classifier_probs(head, val.q)
+        r = scores_summary(probs, val.labels)
+        r["per_world"] = {name: scores_summary(probs[val.sequence == i], val.labels[val.sequence == i])["macro_recall"]
+                          for i, name in enumerate(val.names)}
+        r["seconds"] = seconds
+        runs.append(r)
+    macro = [r["macro_recall"] for r in runs]
+    return {"macro_mean": float(np.mean(macro)), "macro_std": float(np.std(macro)), "runs": runs,
+            "per_class_mean": {c: float(np.mean([r["recall_per_class"][c] for r in runs])) for c in CLASSES},
+            "per_world_mean": {w: float(np.mean([r["per_world"][w] for r in runs])) for w in val.names},
+            "confusion_sum": np.sum([r["confusion"] for r in runs], axis=0).tolist(),
+            "fit_seconds_mean": float(np.mean([r["seconds"] for r in runs]))}
+
+
+def show(label: str, r: dict, n_seeds: int) -> None:
+    per = " ".join(f"{c} {r['per_class_mean'][c]:.3f}" for c in CLASSES)
+    worlds = " ".join(f"{w} {v:.3f}" for w, v in r["per_world_mean"].items())
+    print(f"{label:<44} macro {r['macro_mean']:.3f} ± {r['macro_std']:.3f} ({n_seeds} seeds; {per}; "
+          f"fit {r['fit_seconds_mean']:.1f} s)")
+    print(f"{'':<44} per world: {worlds}")
+
+
+def show_confusion(title: str, m) -> None:
+    m = np.asarray(m)
+    print(f"  {title} (rows true, columns predicted)")
+    print("  " + " " * 10 + "".join(f"{c:>10}" for c in CLASSES))
+    for c, row in zip(CLASSES, m):
+        print("  " + f"{c:<10}" + "".join(f"{x:>10d}" for x in row))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--model", type=Path, required=True, help="model folder whose descriptor gives q")
+    ap.add_argument("--cache", type=Path, default=None, help="range-image cache (default DATA/.cache)")
+    ap.add_argument("--also", type=Path, nargs="*", default=[], help="sequence folders to try as extra data")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--sweep", action="store_true")
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args(argv)
+    model = DescriptorModel.load(a.model)
+    model.set_threads(1)
+    cache = a.cache or (a.data / ".cache")
+    seeds = list(range(a.seeds))
+
+    def q_of(dirs):
+        return describe_sequences(model, [load_sequence_images(d, model.spec, cache) for d in dirs])
+
+    def present(worlds):
+        return [a.data / n for n, *_ in worlds if n not in CLASSIFIER_SKIP and (a.data / n / "meta.json").exists()]
+
+    base_dirs, extra_dirs, val_dirs = present(TRAIN_WORLDS), present(CLASSIFIER_WORLDS), present(VAL_WORLDS)
+    t0 = time.perf_counter()
+    val = q_of(val_dirs).scans()
+    base = q_of(base_dirs)
+    extra = q_of(extra_dirs) if extra_dirs else None
+    print(f"model {a.model}; q of {len(base.q)} + {0 if extra is None else len(extra.q)} training items and "
+          f"{len(val.q)} held-out scans in {time.perf_counter() - t0:.0f} s")
+    print(f"held-out worlds: {', '.join(val.names)}; class counts "
+          + ", ".join(f"{c} {int(np.sum(val.labels == i))}" for i, c in enumerate(CLASSES)))
+
+    def join(*parts):
+        from threedeg.train.classifier import LabelledQ
+
+        off = np.cumsum([0] + [len(p.names) for p in parts])
+        return LabelledQ(np.concatenate([p.q for p in parts]), np.concatenate([p.labels for p in parts]),
+                         np.concatenate([p.is_scan for p in parts]),
+                         np.concatenate([p.sequence + o for p, o in zip(parts, off)]),
+                         [n for p in parts for n in p.names])
+
+    results: dict = {}
+    if val.probs is not None:
+        own = scores_summary(val.probs, val.labels)
+        own["per_world"] = {n: scores_summary(val.probs[val.sequence == i], val.labels[val.sequence == i])
+                            ["macro_recall"] for i, n in enumerate(val.names)}
+        results["model's own classifier"] = own
+        per = " ".join(f"{c} {own['recall_per_class'][c]:.3f}" for c in CLASSES)
+        print(f"{'the model' + chr(39) + 's own classifier':<44} macro {own['macro_recall']:.3f} ({per})")
+        print(f"{'':<44} per world: " + " ".join(f"{w} {v:.3f}" for w, v in own["per_world"].items()))
+        show_confusion("the model's own classifier", own["confusion"])
+    cfg = ClassifierFitConfig()
+    print(f"-- re-fit, ClassifierFitConfig defaults: {cfg.to_dict()}")
+    r = results["re-fit: training worlds"] = fit_and_score(base, val, cfg, seeds)
+    show(f"re-fit on {len(base.names)} training worlds", r, len(seeds))
+    show_confusion(f"summed over {len(seeds)} seeds", r["confusion_sum"])
+    if extra is not None:
+        both = join(base, extra)
+        r = results["re-fit: training + classifier worlds"] = fit_and_score(both, val, cfg, seeds)
+        show(f"re-fit on those + {', '.join(extra.names)}", r, len(seeds))
+        show_confusion(f"summed over {len(seeds)} seeds", r["confusion_sum"])
+        for d in a.also:
+            r = results[f"re-fit: + {d.name}"] = fit_and_score(join(both, q_of([d])), val, cfg, seeds)
+            show(f"  the same + {d.name}", r, len(seeds))
+    if a.sweep:
+        print("-- sweep (one setting changed from the defaults; training worlds alone)")
+        for over in ({"steps": 500}, {"steps": 6000}, {"hidden": 32}, {"hidden": 128}, {"hidden": 256},
+                     {"dropout": 0.3}, {"weight_decay": 1e-3}, {"weight_decay": 1e-2}, {"label_smoothing": 0.0},
+                     {"label_smoothing": 0.3}, {"lr": 1e-3}, {"use_map_places": False}):
+            r = results[f"sweep {over}"] = fit_and_score(base, val, replace(cfg, **over), seeds)
+            show(f"  {json.dumps(over)}", r, len(seeds))
+    if a.json:
+        a.json.write_text(json.dumps(results, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
