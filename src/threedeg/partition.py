@@ -306,20 +306,25 @@ class MapPartitioner:
         # One pass does both occlusion and sampling (see _visible_candidates); the nearest point per
         # (beam, column) wins.
         src, shift = self._fill_near_gaps(x, y, voxel)
-        cols = self.spec.cols
-        flat = v[src] * cols + (u[src] - shift) % cols
-        _, win = nearest_per_pixel(flat, r[src], self.spec.rows * cols)
-        win = np.sort(win)
-        pick = src[win]
+        n, cols = len(x), self.spec.cols
+        # Entries [0, n) are the points themselves (shift 0), the rest their copies.
+        flat = np.empty(len(src), dtype=np.int64)
+        np.multiply(v, cols, out=flat[:n])
+        flat[:n] += u
+        sc = src[n:]
+        flat[n:] = v.take(sc) * cols + (u.take(sc) - shift[n:]) % cols
+        _, win = nearest_per_pixel(flat, r.take(src), self.spec.rows * cols)
+        win.sort()
+        pick = src.take(win)
         out = np.empty((len(pick), 3), np.float32)
-        out[:, 0], out[:, 1], out[:, 2] = x[pick], y[pick], z[pick]
-        turned = shift[win] != 0
-        if turned.any():
+        out[:, 0], out[:, 1], out[:, 2] = x.take(pick), y.take(pick), z.take(pick)
+        k = int(np.searchsorted(win, n))  # win ascends: the copies that won come last
+        if k < len(win):
             # A copy is its point turned about z by whole columns (+1 column = −360°/cols of yaw, see u).
-            a = shift[win][turned] * (2.0 * np.pi / cols)
+            a = shift.take(win[k:]) * (2.0 * np.pi / cols)
             c, s_ = np.cos(a).astype(np.float32), np.sin(a).astype(np.float32)
-            p = out[turned]
-            out[turned] = np.column_stack([c * p[:, 0] - s_ * p[:, 1], s_ * p[:, 0] + c * p[:, 1], p[:, 2]])
+            p = out[k:]
+            out[k:] = np.column_stack([c * p[:, 0] - s_ * p[:, 1], s_ * p[:, 0] + c * p[:, 1], p[:, 2]])
         return out
 
     def _crop(self, pose: np.ndarray):
