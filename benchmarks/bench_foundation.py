@@ -2,7 +2,9 @@
 
     python benchmarks/bench_foundation.py [--submaps 1000] [--points 1600000]
 
-Prints JSON. Goals (issue 2): projection ≤ 2 ms; partition ≤ 10 s on 2 cores.
+Prints JSON, with the load average beside the times (other work on the machine slows them). Goals (issue 2):
+projection ≤ 2 ms; partition ≤ 10 s on 2 cores. "cut_ms_per_submap_1_thread" is the median over the submaps
+cut one at a time on one thread (the cost per place that bounds the database build rate, issue 5).
 """
 
 from __future__ import annotations
@@ -64,12 +66,19 @@ def main():
     t1 = time.perf_counter()
     subs = part.submaps(poses)
     t2 = time.perf_counter()
+    one = []
+    for pose in poses[:: max(1, len(poses) // 200)]:
+        t = time.perf_counter()
+        part.submap(pose)
+        one.append(time.perf_counter() - t)
     print(json.dumps({
         "cpu_count": os.cpu_count(),
         "project_30k_ms_median": times,
         "partition": {"map_points": args.points, "submaps": args.submaps, "prepare_s": round(t1 - t0, 2),
                       "cut_s": round(t2 - t1, 2), "total_s": round(t2 - t0, 2),
+                      "cut_ms_per_submap_1_thread": round(1e3 * float(np.median(one)), 2),
                       "mean_points_per_submap": int(np.mean([len(x) for x in subs]))},
+        "load_average_1min": round(os.getloadavg()[0], 2),
         "goals": {"project_ms": 2.0, "partition_total_s": 10.0},
     }, indent=2))
 
