@@ -270,16 +270,16 @@ class MapPartitioner:
             return out
 
         # numpy sorts and gathers, and the spacing measure's k-d tree build, run without the GIL: two threads
-        # share the spacing and the chains. (One thread per chain was slower overall, by the page faults and
-        # cache misses of its larger working set, and peaked 30 MB higher on the bench world.)
+        # share the spacing and the chains. (One thread per chain made the bench build slower on the shared
+        # 2-core machine, by the page faults and cache misses of a larger working set, and peaked 30 MB higher.)
         with ThreadPoolExecutor(2) as ex:
             spacing = ex.submit(map_point_spacing, pts)
             jobs = [ex.submit(thin_chain, chain) for chain in chains]
-            cells = {i: c for chain, job in zip(chains, jobs) for i, c in zip(chain, job.result())}
+            by_level = {i: c for chain, job in zip(chains, jobs) for i, c in zip(chain, job.result())}
             native = spacing.result()
-        built = [(inner, outer, voxel, cells[i]) for i, (inner, outer, voxel) in enumerate(shells)]
         # A level is never denser than the map itself: the gap filling below needs the real spacing.
-        self.levels = [(inner, outer, max(voxel, native), cells) for inner, outer, voxel, cells in built]
+        self.levels = [(inner, outer, max(voxel, native), by_level[i])
+                       for i, (inner, outer, voxel) in enumerate(shells)]
         self._level_voxels = np.array([lv[2] for lv in self.levels], dtype=np.float32)
         self.spec = RangeImageSpec.beams(lidar, config.visibility_cols)
         self.spec = RangeImageSpec(self.spec.rows, self.spec.cols, self.spec.fov_down_deg, self.spec.fov_up_deg,
@@ -296,7 +296,7 @@ class MapPartitioner:
 
     def submap(self, pose: np.ndarray) -> np.ndarray:
         """Visible map points around ``pose``, in the pose's local frame, float32 (M, 3)."""
-        x, y, z, voxel = self._crop(pose)
+        x, y, z, voxel = self._local_crop(pose)
         if not self.config.visibility:
             local = np.column_stack([x, y, z])
             r = np.linalg.norm(local, axis=1)
@@ -327,7 +327,7 @@ class MapPartitioner:
             out[k:] = np.column_stack([c * p[:, 0] - s_ * p[:, 1], s_ * p[:, 0] + c * p[:, 1], p[:, 2]])
         return out
 
-    def _crop(self, pose: np.ndarray):
+    def _local_crop(self, pose: np.ndarray):
         """The crop around ``pose`` in its local frame, m_local = Rᵀ (m − t) (DESIGN.md §1), as float32 rows
         (x, y, z), with each point's level voxel: level after level, each in its cells' storage order.
 
