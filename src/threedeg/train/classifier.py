@@ -45,6 +45,9 @@ class ClassifierFitConfig:
     dropout: float = 0.0  # on the hidden layer, training only (the exported graph has none)
     label_smoothing: float = 0.1
     use_map_places: bool = True  # train on the map's submaps too (labelled from map_labels.csv)
+    # Copies of each training image turned by a random yaw (a column roll, exact for this projection), for
+    # variants whose q is not yaw-invariant (3deg); None: 0 for 3deg-eq (q exactly invariant), else 4.
+    yaw_rolls: int | None = None
     seed: int = 0
     threads: int = 1
 
@@ -71,19 +74,25 @@ class LabelledQ:
         return self.select(self.is_scan)
 
 
-def describe_sequences(model, seqs: Sequence[SequenceImages]) -> LabelledQ:
-    """q of every scan and map place of `seqs` through a runtime DescriptorModel (onnxruntime)."""
+def describe_sequences(model, seqs: Sequence[SequenceImages], yaw_rolls: int = 0, seed: int = 0) -> LabelledQ:
+    """q of every scan and map place of `seqs` through a runtime DescriptorModel (onnxruntime); with
+    `yaw_rolls`, also of that many copies of each image rolled by a random number of columns (random yaw)."""
+    rng = np.random.default_rng(seed)
     qs, probs, labels, is_scan, seq_id = [], [], [], [], []
     for i, s in enumerate(seqs):
         for images, lab, scan in ((s.scan_images, s.scan_labels, True), (s.map_images, s.map_labels, False)):
             if len(images) == 0:
                 continue
-            d = model.describe(images)
-            qs.append(d.q)
-            probs.append(d.class_probs)
-            labels.append(np.asarray(lab, np.int64))
-            is_scan.append(np.full(len(images), scan))
-            seq_id.append(np.full(len(images), i))
+            for r in range(1 + max(0, int(yaw_rolls))):
+                if r:
+                    shifts = rng.integers(0, images.shape[-1], len(images))
+                    images = np.stack([np.roll(im, int(k), axis=-1) for im, k in zip(images, shifts)])
+                d = model.describe(images)
+                qs.append(d.q)
+                probs.append(d.class_probs)
+                labels.append(np.asarray(lab, np.int64))
+                is_scan.append(np.full(len(images), scan))
+                seq_id.append(np.full(len(images), i))
     if not qs:
         raise InputError("classifier: the sequences hold no images")
     return LabelledQ(np.concatenate(qs).astype(np.float32), np.concatenate(labels), np.concatenate(is_scan),
@@ -160,12 +169,13 @@ def classifier_probs(classifier, q: np.ndarray) -> np.ndarray:
 
 
 def _card_section(cfg: ClassifierFitConfig, train_names, val_names, before: dict | None, after: dict | None,
-                  seconds: float, source: Path) -> str:
+                  seconds: float, source: Path, rolls: int) -> str:
     lines = ["", "## Classifier re-fitted on frozen q (threedeg.train.classifier)", "",
              f"The descriptor is that of `{source.name}` (descriptor.onnx copied unchanged); the classifier was "
              f"trained again on its q of {len(train_names)} training worlds ({', '.join(train_names)}) for "
-             f"{cfg.steps} steps in {seconds:.1f} s: class-balanced batches of {cfg.batch}, label smoothing "
-             f"{cfg.label_smoothing}, multi-class hinge, Adam lr {cfg.lr}, hidden {cfg.hidden}"
+             f"{cfg.steps} steps in {seconds:.1f} s ({rolls} yaw-rolled copies per image): class-balanced "
+             f"batches of {cfg.batch}, label smoothing {cfg.label_smoothing}, multi-class hinge, Adam lr {cfg.lr}, "
+             f"hidden {cfg.hidden}"
              + (", map places included" if cfg.use_map_places else "") + ".", ""]
     if after is not None:
         lines += [f"Held-out worlds ({', '.join(val_names)}), scans as recorded:", "",
@@ -209,7 +219,9 @@ def refit_classifier(model_dir: Path, train_dirs: Sequence[Path], out: Path, val
         check_lidar(open_training_sequence(d), rt.lidar, f"the model in {model_dir}")
     rt.set_threads(cfg.threads)
     t0 = time.perf_counter()
-    train_q = describe_sequences(rt, [load_sequence_images(d, rt.spec, cache_dir) for d in train_dirs])
+    rolls = cfg.yaw_rolls if cfg.yaw_rolls is not None else (0 if rt.variant == "3deg-eq" else 4)
+    train_q = describe_sequences(rt, [load_sequence_images(d, rt.spec, cache_dir) for d in train_dirs], rolls,
+                                 cfg.seed)
     val_q = (describe_sequences(rt, [load_sequence_images(d, rt.spec, cache_dir) for d in val_dirs]).scans()
              if val_dirs else None)
     log(f"q of {len(train_q.q)} training items, {0 if val_q is None else len(val_q.q)} held-out scans "
@@ -243,14 +255,20 @@ def refit_classifier(model_dir: Path, train_dirs: Sequence[Path], out: Path, val
         diff = export_classifier_onnx(head, net.q_dim, tmp)
         card = (model_dir / "MODEL_CARD.md").read_text() if (model_dir / "MODEL_CARD.md").exists() else \
             f"# threedeg model — variant `{rt.variant}`\n"
+        if after is not None:  # the card's own classifier figure is the replaced head's: say so at the top
+            title, _, rest = card.partition("\n")
+            was = "" if before is None else f" (was {before['macro_recall']:.3f})"
+            card = (f"{title}\n\n**Classifier re-fitted on frozen q**: held-out macro recall "
+                    f"{after['macro_recall']:.3f}{was}; the figures below the settings are those of the original "
+                    f"training, the last section those of the re-fit.\n{rest}")
         card += _card_section(cfg, train_q.names, [] if val_q is None else
-                              [n for n in (Path(d).name for d in val_dirs)], before, after, seconds, model_dir)
+                              [n for n in (Path(d).name for d in val_dirs)], before, after, seconds, model_dir, rolls)
         (tmp / "MODEL_CARD.md").write_text(card)
         config = {k: v for k, v in config.items() if k != "files"}
         config["net"] = net.to_dict()
         config["onnx_max_abs_diff"] = {**config.get("onnx_max_abs_diff", {}), "classifier.onnx": diff}
         training = dict(config.get("training", {}))
-        training["classifier_refit"] = {"config": cfg.to_dict(), "train": train_q.names,
+        training["classifier_refit"] = {"config": {**cfg.to_dict(), "yaw_rolls": rolls}, "train": train_q.names,
                                         "val": [Path(d).name for d in val_dirs], "seconds": round(seconds, 2),
                                         "loss_curve": curve, "before": before, "after": after}
         config["training"] = training

@@ -129,6 +129,7 @@ def main(argv=None):
     c.add_argument("--steps", type=int, default=None)
     c.add_argument("--hidden", type=int, default=None)
     c.add_argument("--seed", type=int, default=None)
+    c.add_argument("--yaw-rolls", type=int, default=None, help="yaw-rolled copies per image (default: 0 for 3deg-eq)")
     c.add_argument("--cache", type=Path, default=None, help="range-image cache shared between runs")
     sh = sub.add_parser("ship", help="copy a trained model folder into the package as the default")
     sh.add_argument("model", type=Path)
@@ -146,7 +147,7 @@ def main(argv=None):
         from threedeg.errors import InputError
         from threedeg.train.classifier import ClassifierFitConfig, refit_classifier
 
-        over = {"steps": a.steps, "hidden": a.hidden, "seed": a.seed}
+        over = {"steps": a.steps, "hidden": a.hidden, "seed": a.seed, "yaw_rolls": a.yaw_rolls}
         ccfg = replace(ClassifierFitConfig(), **{k: v for k, v in over.items() if v is not None})
         val = [a.data / n for n, _, _ in VAL_WORLDS if (a.data / n / "meta.json").exists()]
         try:
