@@ -262,3 +262,24 @@ def test_cell_ball_on_a_wide_wall_equals_brute_force():
             want = wall[(d >= inner) & (d < outer)]
             assert len(got) == len(want) > 0
             assert np.array_equal(got[np.lexsort(got.T)], want[np.lexsort(want.T)])
+
+
+def test_pipelined_build_keeps_place_order(tiny_world):
+    """The database build cuts on worker threads while it describes: each place still gets its own submap's
+    descriptor and floor height, in trajectory order, whatever the number of workers and the batch size."""
+    from threedeg.database import DatabaseConfig, PlaceDatabase, floor_height, load_model
+    from threedeg.io.trajectory import Trajectory
+
+    map_points, poses, lidar = tiny_world
+    poses = poses[:37]  # more than two batches of 16, the last one short
+    traj = Trajectory(poses, np.arange(len(poses), dtype=float))
+    model = load_model(None)
+    part = MapPartitioner(map_points, lidar)
+    subs = [part.submap(p) for p in poses]
+    want = model.describe(np.stack([model.image(s) for s in subs]))
+    for workers, batch in ((1, 16), (3, 5)):
+        config = DatabaseConfig(partition=PartitionConfig(workers=workers), batch_size=batch)
+        db = PlaceDatabase.build(map_points, traj, model, lidar=lidar, config=config)
+        assert np.array_equal(db.q, want.q) and np.array_equal(db.w, want.w)
+        assert np.array_equal(db.floor_heights, np.array([floor_height(s) for s in subs], np.float32),
+                              equal_nan=True)
