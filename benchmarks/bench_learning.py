@@ -76,6 +76,13 @@ def evaluate_variant(model: DescriptorModel, seqs, rolled: bool, seed: int = 123
            "per_world": {s.name: r for s, r in zip(seqs, per)}}
     out.update(classifier_recall(np.concatenate(probs) if probs else None,
                                  np.concatenate(labels) if labels else np.zeros(0, int)))
+    if probs:  # where the classifier fails: per held-out world, and the pooled confusion matrix
+        out["classifier_per_world"] = {s.name: classifier_recall(p, lab)["classifier_recall"]
+                                       for s, p, lab in zip(seqs, probs, labels)}
+        lab, pred = np.concatenate(labels), np.argmax(np.concatenate(probs), axis=1)
+        conf = np.zeros((3, 3), int)
+        np.add.at(conf, (lab[lab >= 0], pred[lab >= 0]), 1)
+        out["classifier_confusion"] = conf.tolist()
     return out
 
 
@@ -160,6 +167,10 @@ def main(argv=None) -> int:
         row("yaw MAE on top-1 hits (°)", lambda r, c=cond: r[c]["top1_yaw_mae_deg"], "{:.2f}")
         row("classifier macro recall", lambda r, c=cond: r[c]["classifier_recall"], "{:.3f}",
             PAPER["classifier_recall"])
+        for i, cls in enumerate(("straight", "junction", "turn")):
+            row(f"  recall {cls}", lambda r, c=cond, i=i: r[c]["classifier_recall_per_class"][i], "{:.3f}")
+        for d in val_dirs:
+            row(f"  macro recall {d.name}", lambda r, c=cond, n=d.name: r[c]["classifier_per_world"][n], "{:.3f}")
     print("-- cost")
     row("descriptor latency, 1 thread (ms)", lambda r: r["latency_ms"], "{:.2f}",
         f"load average {load[0]:.2f} → {load[1]:.2f}")
@@ -169,6 +180,11 @@ def main(argv=None) -> int:
     if a.refine:
         row("success after refinement", lambda r: r["refine"]["success_rate"], "{:.3f}")
         row("locate median (ms)", lambda r: r["refine"]["locate_ms_median"], "{:.1f}")
+    for v in names:
+        conf = results[v]["random_yaw"].get("classifier_confusion")
+        if conf is not None:
+            print(f"classifier confusion of {v}, random yaw (rows true, columns predicted: straight junction turn): "
+                  + "; ".join(" ".join(str(x) for x in row) for row in conf))
     if a.json:
         a.json.write_text(json.dumps(results, indent=2))
     return 0
