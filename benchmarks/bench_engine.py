@@ -124,7 +124,7 @@ def phase_seeded(seq_dir: Path, db_dir: Path, limit: int) -> dict:
         j = int(np.argmin(np.linalg.norm(db.poses[:, :3, 3] - truth[:3, 3], axis=1)))
         rel_yaw = yaw_of(invert(db.poses[j]) @ truth) + np.radians(rng.normal(0, 3.0))
         T0 = db.poses[j] @ yaw_pose(rel_yaw)
-        T0[2, 3] += reloc._height_offset(reloc.observe(points), j)  # the engine's seed height correction
+        T0[2, 3] += float(reloc._height_offsets(reloc.observe(points), np.array([j]))[0])  # the engine's seed height
         for name in rows:
             t, c = time.perf_counter(), time.process_time()
             scan = prepare_scan(points, cfg)
