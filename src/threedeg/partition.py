@@ -272,9 +272,12 @@ class MapPartitioner:
         # numpy sorts and gathers, and the spacing measure's k-d tree build, run without the GIL: two threads
         # share the spacing and the chains. (One thread per chain made the bench build slower on the shared
         # 2-core machine, by the page faults and cache misses of a larger working set, and peaked 30 MB higher.)
+        # Longest chain first, then the spacing, then the rest: the two threads finish close together.
+        chains.sort(key=len, reverse=True)
         with ThreadPoolExecutor(2) as ex:
+            jobs = [ex.submit(thin_chain, chains[0])]
             spacing = ex.submit(map_point_spacing, pts)
-            jobs = [ex.submit(thin_chain, chain) for chain in chains]
+            jobs += [ex.submit(thin_chain, chain) for chain in chains[1:]]
             by_level = {i: c for chain, job in zip(chains, jobs) for i, c in zip(chain, job.result())}
             native = spacing.result()
         # A level is never denser than the map itself: the gap filling below needs the real spacing.
