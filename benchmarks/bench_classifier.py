@@ -8,7 +8,7 @@ smoothing, multi-class hinge) and scored on the held-out worlds' scans (threedeg
 Printed: the model's own classifier; the re-fit on the descriptor's training worlds alone and with the
 classifier's extra worlds (recipe.CLASSIFIER_WORLDS), each over several seeds (mean ± std of macro recall,
 per class, per world) with confusion matrices; each --also folder added on its own; with --sweep, a
-one-factor-at-a-time sweep of the head's settings (on the training worlds alone).
+one-factor-at-a-time sweep of the head's settings (on the shipped data: training + classifier worlds).
 Held-out figures are the only ones here: choosing settings by them would overfit the held-out set, so the
 shipped settings are ClassifierFitConfig's defaults (the paper's recipe, not tuned on these worlds).
 """
@@ -148,11 +148,12 @@ def main(argv=None) -> int:
             r = results[f"re-fit: + {d.name}"] = fit_and_score(join(both, q_of([d])), val, cfg, seeds)
             show(f"  the same + {d.name}", r, len(seeds))
     if a.sweep:
-        print("-- sweep (one setting changed from the defaults; training worlds alone)")
+        sweep_on = both if extra is not None else base
+        print(f"-- sweep (one setting changed from the defaults; on {', '.join(sweep_on.names)})")
         for over in ({"steps": 500}, {"steps": 6000}, {"hidden": 32}, {"hidden": 128}, {"hidden": 256},
                      {"dropout": 0.3}, {"weight_decay": 1e-3}, {"weight_decay": 1e-2}, {"label_smoothing": 0.0},
                      {"label_smoothing": 0.3}, {"lr": 1e-3}, {"use_map_places": False}):
-            r = results[f"sweep {over}"] = fit_and_score(base, val, replace(cfg, **over), seeds)
+            r = results[f"sweep {over}"] = fit_and_score(sweep_on, val, replace(cfg, **over), seeds)
             show(f"  {json.dumps(over)}", r, len(seeds))
     if a.json:
         a.json.write_text(json.dumps(results, indent=2, default=float))

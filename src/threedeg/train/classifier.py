@@ -211,7 +211,7 @@ def refit_classifier(model_dir: Path, train_dirs: Sequence[Path], out: Path, val
         raise InputError(f"{model_dir}: variant 'oreos' has no classifier (use 3deg or 3deg-eq)")
     if "weights.safetensors" not in rt.files:
         raise InputError(f"{model_dir}: no weights.safetensors to update")
-    if out.exists() and out != model_dir and (not out.is_dir() or any(out.iterdir())):
+    if out.exists() and out.resolve() != model_dir.resolve() and (not out.is_dir() or any(out.iterdir())):
         raise InputError(f"{out}: exists and is not empty; choose a new --out")
     if not train_dirs:
         raise InputError("classifier: give at least one training sequence folder")
@@ -280,7 +280,7 @@ def refit_classifier(model_dir: Path, train_dirs: Sequence[Path], out: Path, val
             sess = ort.InferenceSession(str(tmp / "classifier.onnx"), providers=["CPUExecutionProvider"])
             if scores_summary(sess.run(["probs"], {"q": val_q.q})[0], val_q.labels)["confusion"] != after["confusion"]:
                 raise RuntimeError("classifier.onnx does not reproduce the trained head's predictions")
-        if out.exists() and out == model_dir:
+        if out.exists() and out.resolve() == model_dir.resolve():
             for sub in out.iterdir():  # keep checkpoints and caches
                 if sub.is_dir():
                     sub.rename(tmp / sub.name)
