@@ -145,3 +145,21 @@ def test_refit_bad_input(world, model_dir, tmp_path):
     with pytest.raises(InputError, match="at least one"):
         refit_classifier(model_dir, [], tmp_path / "o2", (), ClassifierFitConfig(steps=5), **QUIET)
     assert not (tmp_path / "o2").exists()
+
+
+def test_cli_train_classifier_only(world, model_dir, tmp_path):
+    from typer.testing import CliRunner
+
+    from threedeg.cli import app
+
+    seq, _ = world
+    out = tmp_path / "cli-refit"
+    r = CliRunner().invoke(app, ["train", str(seq), "--out", str(out), "--init", str(model_dir), "--classifier-only",
+                                 "--val", str(seq)])
+    assert r.exit_code == 0, r.output
+    assert "held-out macro recall" in r.output
+    assert sha256_file(out / "descriptor.onnx") == sha256_file(model_dir / "descriptor.onnx")
+    assert DescriptorModel.load(out).has_classifier
+    # Without --init: one line, exit 2, nothing written.
+    r = CliRunner().invoke(app, ["train", str(seq), "--out", str(tmp_path / "no"), "--classifier-only"])
+    assert r.exit_code == 2 and "--init" in r.output and not (tmp_path / "no").exists()

@@ -89,10 +89,13 @@ def train(
     device: str = typer.Option("auto", help="cpu, cuda or auto."),
     seed: int = typer.Option(0),
     resume: bool = typer.Option(False, help="Resume from the checkpoint in --out."),
+    classifier_only: bool = typer.Option(False, "--classifier-only",
+                                         help="Re-fit only the classifier of the --init model on its frozen q "
+                                              "(seconds; descriptor unchanged)."),
 ):
     """Train the descriptor network (needs the 'train' extra: PyTorch)."""
     _call("threedeg.train.command", "cmd_train", dirs=dirs, out=out, variant=variant, init=init,
-          epochs=epochs, val=val, device=device, seed=seed, resume=resume)
+          epochs=epochs, val=val, device=device, seed=seed, resume=resume, classifier_only=classifier_only)
 
 
 @app.command("build-db")

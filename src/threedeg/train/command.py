@@ -134,11 +134,27 @@ def run_training(dirs, out: Path, variant: str = "3deg", init=None, epochs=None,
 
 
 def cmd_train(dirs, out, variant="3deg", init=None, epochs=None, val=(), device="auto", seed=0,
-              resume=False) -> int:
+              resume=False, classifier_only=False) -> int:
     try:
         import torch  # noqa: F401
     except ImportError:
         raise InputError("train: PyTorch is not installed (pip install 'threedeg[train]')") from None
+    if classifier_only:
+        # The head alone on frozen q of the --init model (threedeg.train.classifier): variant, epochs, device
+        # and resume do not apply.
+        from threedeg.model.runtime import DEFAULT_MODEL_DIR
+        from threedeg.train.classifier import ClassifierFitConfig, refit_classifier
+
+        if init is None:
+            raise InputError("train --classifier-only: give the model to re-fit with --init (a folder or 'default')")
+        init_dir = DEFAULT_MODEL_DIR if str(init) == "default" else Path(init)
+        if Path(out).resolve() == DEFAULT_MODEL_DIR.resolve():
+            raise InputError(f"{out}: is the shipped default model; write the re-fitted model elsewhere")
+        r = refit_classifier(init_dir, [Path(d) for d in dirs], Path(out), [Path(d) for d in val],
+                             ClassifierFitConfig(seed=seed))
+        if r["after"] is None:
+            print(f"{out}: classifier re-fitted (no --val folders: no held-out figure)")
+        return 0
     if device not in ("auto", "cpu", "cuda") and not str(device).startswith("cuda:"):
         raise InputError(f"--device: use cpu, cuda or auto, not '{device}'")
     run_training(dirs, Path(out), variant, init, epochs, list(val), device, seed, resume)
