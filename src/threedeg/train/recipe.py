@@ -1,7 +1,7 @@
 """The recipe of the shipped default model: which simulated worlds train it, which check it.
 
     python -m threedeg.train.recipe data DATA_DIR          # simulate the worlds (skips existing folders)
-    python -m threedeg.train.recipe train DATA_DIR OUT --variant 3deg-eq
+    python -m threedeg.train.recipe train DATA_DIR OUT --variant 3deg-eq   # then re-fits its classifier
     python -m threedeg.train.recipe classifier DATA_DIR MODEL_DIR --out OUT   # re-fit the classifier alone
 
 Validation worlds are never trained on: other seeds of the procedural presets (new layouts) and a real
@@ -122,6 +122,8 @@ def main(argv=None):
     t.add_argument("--resume", action="store_true")
     t.add_argument("--oreos-out", type=Path, default=None, help="3deg: also export its stage 1 as oreos here")
     t.add_argument("--cache", type=Path, default=None, help="range-image cache shared between runs")
+    t.add_argument("--no-classifier-refit", action="store_true",
+                   help="keep stage 2's classifier (default: re-fit it on frozen q afterwards, as the shipped model)")
     c = sub.add_parser("classifier", help="re-fit the classifier of a model on frozen q (threedeg.train.classifier)")
     c.add_argument("data", type=Path)
     c.add_argument("model", type=Path)
@@ -168,6 +170,12 @@ def main(argv=None):
     val = [a.data / n for n, _, _ in VAL_WORLDS if (a.data / n / "meta.json").exists()]
     run_training(train, a.out, a.variant, val=val, config=cfg, progress=False, note=a.note,
                  cache_dir=a.cache, oreos_out=a.oreos_out, resume=a.resume)
+    if a.variant != "oreos" and not a.no_classifier_refit:
+        # Stage 2 gives the classifier only a few dozen optimiser steps (768 triplets / 32 per batch × 2 epochs
+        # for the shipped model: macro recall 0.723); the re-fit on frozen q gives it thousands (0.877).
+        from threedeg.train.classifier import ClassifierFitConfig, refit_classifier
+
+        refit_classifier(a.out, classifier_train_dirs(a.data), a.out, val, ClassifierFitConfig(), cache_dir=a.cache)
     return 0
 
 
