@@ -163,3 +163,16 @@ def test_cli_train_classifier_only(world, model_dir, tmp_path):
     # Without --init: one line, exit 2, nothing written.
     r = CliRunner().invoke(app, ["train", str(seq), "--out", str(tmp_path / "no"), "--classifier-only"])
     assert r.exit_code == 2 and "--init" in r.output and not (tmp_path / "no").exists()
+
+
+def test_refit_with_unlabelled_val_and_unlabelled_train(world, model_dir, tmp_path):
+    seq, _ = world
+    bare = tmp_path / "bare"
+    shutil.copytree(seq, bare)
+    (bare / "labels.csv").unlink()
+    (bare / "map_labels.csv").unlink()
+    r = refit_classifier(model_dir, [seq], tmp_path / "o", [bare], ClassifierFitConfig(steps=20), **QUIET)
+    assert r["after"] is None and DescriptorModel.load(tmp_path / "o").has_classifier
+    with pytest.raises(InputError, match="fewer than two classes"):
+        refit_classifier(model_dir, [bare], tmp_path / "o2", (), ClassifierFitConfig(steps=20), **QUIET)
+    assert not (tmp_path / "o2").exists()

@@ -224,6 +224,9 @@ def refit_classifier(model_dir: Path, train_dirs: Sequence[Path], out: Path, val
                                  cfg.seed)
     val_q = (describe_sequences(rt, [load_sequence_images(d, rt.spec, cache_dir) for d in val_dirs]).scans()
              if val_dirs else None)
+    if val_q is not None and not np.any(val_q.labels >= 0):
+        log("note: the held-out folders have no labels.csv: no held-out figure")
+        val_q = None
     log(f"q of {len(train_q.q)} training items, {0 if val_q is None else len(val_q.q)} held-out scans "
         f"({time.perf_counter() - t0:.0f} s)")
     fit_on = train_q if cfg.use_map_places else train_q.scans()
