@@ -59,13 +59,34 @@ def fit_and_score(train, val, cfg: ClassifierFitConfig, seeds) -> dict:
         r["per_world"] = {name: scores_summary(probs[val.sequence == i], val.labels[val.sequence == i])["macro_recall"]
                           for i, name in enumerate(val.names)}
         r["seconds"] = seconds
+        r["probs"] = probs
         runs.append(r)
+    first_probs = runs[0]["probs"]
+    for r in runs:
+        del r["probs"]
     macro = [r["macro_recall"] for r in runs]
     return {"macro_mean": float(np.mean(macro)), "macro_std": float(np.std(macro)), "runs": runs,
             "per_class_mean": {c: float(np.mean([r["recall_per_class"][c] for r in runs])) for c in CLASSES},
             "per_world_mean": {w: float(np.mean([r["per_world"][w] for r in runs])) for w in val.names},
             "confusion_sum": np.sum([r["confusion"] for r in runs], axis=0).tolist(),
-            "fit_seconds_mean": float(np.mean([r["seconds"] for r in runs]))}
+            "fit_seconds_mean": float(np.mean([r["seconds"] for r in runs])), "probs_first_seed": first_probs}
+
+
+def trigger_fires(probs: np.ndarray, val) -> dict:
+    """Where the junction trigger (threedeg.trigger.EventTrigger, default thresholds) fires when fed each held-out
+    world's scans in order, from the classifier alone (every re-localization taken as a success): fires per label."""
+    from threedeg.trigger import EventTrigger
+
+    j = CLASSES.index("junction")
+    fires = {c: 0 for c in CLASSES}
+    for i in range(len(val.names)):
+        trig = EventTrigger()
+        for p, lab in zip(probs[val.sequence == i], val.labels[val.sequence == i]):
+            if trig.update(float(p[j])):
+                trig.report(True)
+                if lab >= 0:
+                    fires[CLASSES[int(lab)]] += 1
+    return fires
 
 
 def show(label: str, r: dict, n_seeds: int) -> None:
@@ -147,6 +168,13 @@ def main(argv=None) -> int:
         for d in a.also:
             r = results[f"re-fit: + {d.name}"] = fit_and_score(join(both, q_of([d])), val, cfg, seeds)
             show(f"  the same + {d.name}", r, len(seeds))
+    print("-- junction trigger from the classifier alone (EventTrigger defaults; fires at scans labelled …)")
+    counts = ", ".join(f"{c} {int(np.sum(val.labels == i))}" for i, c in enumerate(CLASSES))
+    for name, probs in ([("the model's own classifier", val.probs)] if val.probs is not None else []) + [
+            (f"re-fit ({k.split(': ')[1]}, seed 0)", results[k]["probs_first_seed"]) for k in results
+            if k.startswith("re-fit: ") and not k.startswith("re-fit: + ")]:
+        f = trigger_fires(probs, val)
+        print(f"  {name:<54} " + ", ".join(f"{c} {f[c]}" for c in CLASSES) + f"   (held-out scans: {counts})")
     if a.sweep:
         sweep_on = both if extra is not None else base
         print(f"-- sweep (one setting changed from the defaults; on {', '.join(sweep_on.names)})")
@@ -156,6 +184,8 @@ def main(argv=None) -> int:
             r = results[f"sweep {over}"] = fit_and_score(sweep_on, val, replace(cfg, **over), seeds)
             show(f"  {json.dumps(over)}", r, len(seeds))
     if a.json:
+        for r in results.values():
+            r.pop("probs_first_seed", None)
         a.json.write_text(json.dumps(results, indent=2, default=float))
     return 0
 
