@@ -59,13 +59,22 @@ class RelocalizerConfig:
     # The places nearest in q, up to `candidate_pool` of them (at least top_k), bring seeds; all are
     # pre-scored in one pass (refine.NearMapGrid: ~2 ms for 300 seeds) and registered best first, by
     # pre-score minus `descriptor_weight` per unit of descriptor distance beyond the nearest place's, at
-    # most `max_attempts` of them. A weak descriptor then costs a registration or two, not the answer:
-    # measured on the unseen tunnel (248 queries, benchmarks/bench_engine.py world), a seed within 2 m and
-    # 12° came first for 87 % of the queries by this order, within the first 5 for 91.5 %; ranking the
-    # top 10 by pre-score and only then the rest (the engine before) needed more than 5 for 17 %.
+    # most `max_attempts` of them. A weak descriptor then costs a registration or two, not the answer.
+    # Measured on all 496 queries of the unseen tunnel (benchmarks/bench_engine.py world, quiet machine;
+    # success / p95 ms): weight 0.5 with 10 attempts 0.956 / 47; 1.0 with 10 0.958 / 49, with 12
+    # 0.966 / 55, with 15 0.968 / 61; the engine before (top 10 by pre-score, then 5 of the next 90)
+    # 0.962 / ~160.
     candidate_pool: int = 100
-    descriptor_weight: float = 0.5
-    max_attempts: int = 6
+    descriptor_weight: float = 1.0
+    max_attempts: int = 12
+    # A seed within this of where an earlier registration of the same query converged is skipped.
+    same_seed_m: float = 0.5
+    same_seed_deg: float = 3.0
+    # A registration gives up before its fine stage when its fitness on 300 points is below this
+    # (refine.refine's give_up_below). Measured after the VGICP stages on the unseen tunnel, the
+    # room-and-pillar mine and the straight corridor: registrations that end accepted ≥ 0.50, rejected
+    # ones 0.41 / 0.27 / 0.97 (median); a failed seed then costs ~3 ms instead of ~8.
+    give_up_below: float = 0.4
     max_height_offset_m: float = 5.0  # largest seed height correction (floor heights of scan and place)
     # Accept at once a verified pose this good; otherwise keep the best verified one over a few more tries.
     confident_fitness: float = 0.85
@@ -362,13 +371,22 @@ class Relocalizer:
         attempts = 0
         first_verified = len(search.verified)
         stop = len(order)
+        landed: list[np.ndarray] = []  # where this query's registrations converged
+        skipped: list[int] = []
         for n, h in enumerate(order):
             if scores[h] < self.config.min_prescore or attempts >= max_attempts:
                 stop = n
                 break
             rank, T0 = hypotheses[h]
+            # Neighbouring places bring seeds that converge to the same pose: a seed next to a pose an
+            # earlier registration of this query landed on would only repeat it, so the attempt goes to
+            # the next, different seed.
+            if any(_near(T0, pose, self.config.same_seed_m, self.config.same_seed_deg) for pose in landed):
+                skipped.append(h)
+                continue
             attempts += 1
-            out, ok = self._register(obs, scan, idx[rank], T0, float(dist[rank]))
+            out, ok = self._register(obs, scan, idx[rank], T0, float(dist[rank]), self.config.give_up_below)
+            landed.append(out.pose)
             v = out.verification
             if candidates is not None and rank < len(candidates):
                 c = candidates[rank]
@@ -390,7 +408,7 @@ class Relocalizer:
                 stop = n + 1
                 break
         search.attempts += attempts
-        for h in order[stop:]:
+        for h in [*skipped, *order[stop:]]:
             rank, T0 = hypotheses[h]
             if scores[h] >= self.config.min_prescore:
                 search.untried.append((float(scores[h]), int(idx[rank]), float(dist[rank]), T0))
@@ -478,6 +496,11 @@ class _Search:
             if dt > cfg.rival_m or dr > cfg.rival_deg:
                 return best, other
         return best, None
+
+
+def _near(a: np.ndarray, b: np.ndarray, max_m: float, max_deg: float) -> bool:
+    dt, dr = relative_pose_error(a, b)
+    return dt <= max_m and dr <= max_deg
 
 
 def _overlap(prepared, probe: np.ndarray, seeds: np.ndarray, radius_m: float) -> np.ndarray:
