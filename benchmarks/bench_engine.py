@@ -225,6 +225,7 @@ def main() -> None:
             "refine_median_ratio": round(paper["median_ms_by_stage"]["refine"]
                                          / max(ours_same["median_ms_by_stage"]["refine"], 1e-6), 2),
             "success_rate": {"engine": ours_same["success_rate"], "paper": paper["success_rate"]},
+            "latency_ms": {"engine": ours_same["latency_ms"], "paper": paper["latency_ms"]},
         },
         "refinement_from_good_seeds": seeded,
         "goals": {"median_ms<=30": ours["latency_ms"]["median"] <= 30, "p95_ms<=60": ours["latency_ms"]["p95"] <= 60,
