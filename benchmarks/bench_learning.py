@@ -73,6 +73,7 @@ def evaluate_variant(model: DescriptorModel, seqs, rolled: bool, seed: int = 123
                            for k in per[0]["recall_at_k"]},
            "yaw_mae_deg": avg("yaw_mae_deg"), "yaw_std_deg": avg("yaw_std_deg"),
            "top1_yaw_mae_deg": avg("top1_yaw_mae_deg"),
+           "yaw_flip_share": avg("yaw_flip_share"), "yaw_mae_unflipped_deg": avg("yaw_mae_unflipped_deg"),
            "per_world": {s.name: r for s, r in zip(seqs, per)}}
     out.update(classifier_recall(np.concatenate(probs) if probs else None,
                                  np.concatenate(labels) if labels else np.zeros(0, int)))
@@ -165,6 +166,8 @@ def main(argv=None) -> int:
         row("yaw MAE before refinement (°)", lambda r, c=cond: r[c]["yaw_mae_deg"], "{:.2f}", PAPER["yaw_mae_deg"])
         row("yaw STD before refinement (°)", lambda r, c=cond: r[c]["yaw_std_deg"], "{:.2f}")
         row("yaw MAE on top-1 hits (°)", lambda r, c=cond: r[c]["top1_yaw_mae_deg"], "{:.2f}")
+        row("  share of yaw errors > 90° (flips)", lambda r, c=cond: r[c]["yaw_flip_share"], "{:.3f}")
+        row("  yaw MAE without them (°)", lambda r, c=cond: r[c]["yaw_mae_unflipped_deg"], "{:.2f}")
         row("classifier macro recall", lambda r, c=cond: r[c]["classifier_recall"], "{:.3f}",
             PAPER["classifier_recall"])
         for i, cls in enumerate(("straight", "junction", "turn")):

@@ -43,6 +43,10 @@ def recall_and_yaw(place_q: np.ndarray, place_w: np.ndarray, place_poses: np.nda
         out[f"{name}yaw_mae_deg"] = float(np.mean(e))
         out[f"{name}yaw_std_deg"] = float(np.std(e))
         out[f"{name}yaw_median_deg"] = float(np.median(e))
+    # Where the mean comes from: a half turn (a symmetric drift seen from its other end) costs ~180°.
+    e = np.degrees(np.array(err_true)) if err_true else np.array([np.nan])
+    out["yaw_flip_share"] = float(np.mean(e > 90.0)) if err_true else float("nan")
+    out["yaw_mae_unflipped_deg"] = float(np.mean(e[e <= 90.0])) if np.any(e <= 90.0) else float("nan")
     return out
 
 
