@@ -397,7 +397,7 @@ class Relocalizer:
                 if search.best_seed is None or scores[h] > search.best_prescore:
                     search.best_prescore, search.best_seed = float(scores[h]), T0
             else:
-                search.reject(v.reason or "slid", v)
+                search.reject(v.reason or "slid", v, out)
                 if v.reason == "degenerate" and self.config.stop_when_degenerate and not search.verified:
                     search.degenerate_stop = True
                     stop = n + 1
@@ -431,12 +431,14 @@ class Relocalizer:
         _, accepted, accepted_distance = max(search.verified, key=lambda r: r[1].verification.fitness)
         best = accepted.pose
         away = []
-        for _score, i, distance, T0 in sorted(search.untried, key=lambda u: -u[0]):
-            # An alias looks alike to the descriptor too: a place much farther from the scan in q than the
-            # accepted one is not one (and trying such seeds made the rival search register for most
-            # queries of the tunnel benchmark).
+        # An alias looks alike to the descriptor too, so rival seeds are gathered nearest in q first (then
+        # by pre-score), and a place much farther from the scan in q than the accepted one is none. In a
+        # featureless corridor every seed along it overlaps the scan about as well (exact overlaps
+        # 0.96–0.97 at 1 m), so an order by overlap alone registered a seed from the middle while the other
+        # end, turned 180° and the second place in q, fitted as well (bench_aliasing.py, straight, seed 0).
+        for _score, i, distance, T0 in sorted(search.untried, key=lambda u: (u[2], -u[0])):
             if distance > accepted_distance + cfg.rival_descriptor_margin:
-                continue
+                break
             dt, dr = relative_pose_error(T0, best)
             if dt >= cfg.rival_seed_m or dr >= cfg.rival_seed_deg:  # nearer ones converge to the same pose
                 away.append((i, distance, T0))
@@ -448,11 +450,16 @@ class Relocalizer:
         # gate compares exact overlaps (k-d tree, ~0.2 ms a seed) of the accepted seed and the rivals.
         exact = _overlap(self.prepared, probe, np.stack([search.best_seed] + [T0 for _, _, T0 in away]),
                          cfg.prescore_m)
+        # Best first by overlap less the descriptor penalty of the main search: the same place turned
+        # 180° (nearest in q, but overlapping less) comes after the other end of a symmetric corridor.
+        priority = exact[1:] - cfg.descriptor_weight * (np.array([d for _, d, _ in away]) - accepted_distance)
         tried = 0
-        for j in np.argsort(-exact[1:], kind="stable"):
-            if tried >= cfg.rival_attempts or exact[1 + j] < cfg.rival_prescore_ratio * exact[0]:
-                break  # sorted: the rest overlap the scan even less than the accepted seed did
+        for j in np.argsort(-priority, kind="stable"):
             i, distance, T0 = away[j]
+            if tried >= cfg.rival_attempts:
+                break
+            if exact[1 + j] < cfg.rival_prescore_ratio * exact[0]:
+                continue  # it overlaps the scan much less than the accepted seed did: not an alias
             tried += 1
             # Only a pose that fits about as well as the accepted one matters here: give up early on the
             # rest (see rival_give_up).
@@ -461,7 +468,7 @@ class Relocalizer:
             if ok:
                 search.verified.append((int(self.db.place_ids[i]), out, distance))
             else:
-                search.reject(out.verification.reason or "slid", out.verification)
+                search.reject(out.verification.reason or "slid", out.verification, out)
         search.attempts += tried
 
 
@@ -475,13 +482,16 @@ class _Search:
         self.untried: list[tuple[float, int, float, np.ndarray]] = []  # (pre-score, place index, distance, T0)
         self.best_prescore = 0.0  # pre-score of the best-overlapping seed that verified
         self.best_seed: np.ndarray | None = None  # that seed
+        self.near_misses: list[tuple[None, RefineOutcome, float]] = []  # rejected poses with fitness ≥ 0.8
         self.attempts = 0
         self.degenerate_stop = False
 
-    def reject(self, reason: str, v: Verification) -> None:
+    def reject(self, reason: str, v: Verification, outcome: RefineOutcome | None = None) -> None:
         self.counts[reason] = self.counts.get(reason, 0) + 1
         if self.best_rejected is None or v.fitness > self.best_rejected[1].fitness:
             self.best_rejected = (reason, v)
+        if outcome is not None and v.fitness >= 0.8:  # fits, if not well enough to accept: a possible rival
+            self.near_misses.append((None, outcome, float("nan")))
 
     def decide(self, cfg: RelocalizerConfig):
         """(best verified (place, outcome) or None, a rival that fits alike far from it or None)."""
@@ -489,7 +499,10 @@ class _Search:
             return None, None
         best = max(self.verified, key=lambda r: r[1].verification.fitness)
         f = best[1].verification.fitness
-        for other in self.verified:
+        # A pose rejected only for falling just below the fitness gate still fits about as well: in a
+        # symmetric corridor the true place fitted 0.917 while the other end, turned 180°, passed at 0.953
+        # (bench_aliasing.py, straight, seed 1); that is an ambiguity, not a win for the other end.
+        for other in [*self.verified, *self.near_misses]:
             if other is best or other[1].verification.fitness < cfg.ambiguity_ratio * f:
                 continue
             dt, dr = relative_pose_error(other[1].pose, best[1].pose)
