@@ -298,3 +298,25 @@ def test_a_scan_that_fits_two_places_is_ambiguous(twin_tunnels):
         assert one.success, format_result(one)
         dt, dr = relative_pose_error(one.pose, truth)
         assert dt < 0.1 and dr < 1.0, (dt, dr)
+
+
+def test_a_rejected_pose_that_fits_as_well_makes_the_answer_ambiguous():
+    """The gate (min_fitness) is about quality; the ambiguity test compares fits: a far pose rejected at
+    0.917 against an accepted 0.953 is a rival (the straight-corridor false accept of bench_aliasing.py)."""
+    from threedeg.refine import RefineOutcome, Verification
+    from threedeg.relocalize import RelocalizerConfig, _Search
+
+    cfg = RelocalizerConfig()
+    accepted = RefineOutcome(yaw_pose(np.pi, (286.0, 0.0, 0.0)), True, Verification(0.953, 0.02, True), 9)
+    near_miss = RefineOutcome(yaw_pose(0.0, (14.0, 0.0, 0.0)), True,
+                              Verification(0.917, 0.02, False, reason="low-fitness"), 9)
+    poor = RefineOutcome(yaw_pose(0.0, (150.0, 0.0, 0.0)), True, Verification(0.85, 0.03, False, reason="low-fitness"),
+                         9)
+    search = _Search()
+    search.verified.append((142, accepted, 0.119))
+    search.reject("low-fitness", poor.verification, poor)
+    best, rival = search.decide(cfg)
+    assert best[1] is accepted and rival is None  # 0.85 < 0.95 × 0.953: not a rival
+    search.reject("low-fitness", near_miss.verification, near_miss)
+    best, rival = search.decide(cfg)
+    assert best[1] is accepted and rival is not None and rival[1] is near_miss
