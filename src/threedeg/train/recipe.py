@@ -3,6 +3,10 @@
     python -m threedeg.train.recipe data DATA_DIR          # simulate the worlds (skips existing folders)
     python -m threedeg.train.recipe train DATA_DIR OUT --variant 3deg-eq   # then re-fits its classifier
     python -m threedeg.train.recipe classifier DATA_DIR MODEL_DIR --out OUT   # re-fit the classifier alone
+    python -m threedeg.train.recipe finetune DATA_DIR MODEL_DIR OUT   # stage 2 again from a model, then re-fit
+
+The shipped model is `train` (3deg-eq), then `finetune` of that (5 stage-2 epochs at lr 1e-4), whose last step
+re-fits the classifier; its card lists the settings of each step.
 
 Validation worlds are never trained on: other seeds of the procedural presets (new layouts) and a real
 mine mesh (GM-KUM) that no training world comes from.
@@ -23,7 +27,8 @@ TRAIN_WORLDS: list[tuple[str, str, int]] = [  # (folder name, world, seed)
     ("tiny-tunnel-1", "tiny-tunnel", 1),
     ("t-junction-0", "t-junction", 0),
     ("t-junction-1", "t-junction", 1),
-    ("pittsburgh-0", str(SHARED / "mines/pittsburgh/pittsburgh_mine.dae"), 0),
+    # Not the room-and-pillar mine (pittsburgh): benchmarks/bench_aliasing.py measures false accepts on it as a
+    # world the model has never seen, and the shipped model was trained without it.
 ]
 VAL_WORLDS: list[tuple[str, str, int]] = [
     ("val-tunnel-5", "tunnel", 5),
@@ -133,6 +138,14 @@ def main(argv=None):
     c.add_argument("--seed", type=int, default=None)
     c.add_argument("--yaw-rolls", type=int, default=None, help="yaw-rolled copies per image (default: 0 for 3deg-eq)")
     c.add_argument("--cache", type=Path, default=None, help="range-image cache shared between runs")
+    f = sub.add_parser("finetune", help="stage 2 again from MODEL, then re-fit its classifier")
+    f.add_argument("data", type=Path)
+    f.add_argument("model", type=Path)
+    f.add_argument("out", type=Path)
+    f.add_argument("--epochs-stage2", type=int, default=5)
+    f.add_argument("--lr-stage2", type=float, default=1e-4)
+    f.add_argument("--threads", type=int, default=None)
+    f.add_argument("--cache", type=Path, default=None, help="range-image cache shared between runs")
     sh = sub.add_parser("ship", help="copy a trained model folder into the package as the default")
     sh.add_argument("model", type=Path)
     sh.add_argument("--why", type=Path, required=True, help="Markdown: why this variant ships (measured)")
@@ -162,12 +175,24 @@ def main(argv=None):
     from threedeg.train.command import run_training
     from threedeg.train.loop import TrainConfig
 
+    train = [a.data / n for n, _, _ in TRAIN_WORLDS if (a.data / n / "meta.json").exists()]
+    val = [a.data / n for n, _, _ in VAL_WORLDS if (a.data / n / "meta.json").exists()]
+    if a.cmd == "finetune":
+        from threedeg.model.export import load_model_folder
+        from threedeg.train.classifier import ClassifierFitConfig, refit_classifier
+
+        variant = load_model_folder(a.model)[1].variant
+        cfg = replace(TrainConfig(), epochs=0, epochs_stage2=a.epochs_stage2, lr_stage2=a.lr_stage2, hard_after=0.0,
+                      **({"threads": a.threads} if a.threads else {}))
+        run_training(train, a.out, variant, init=a.model, val=val, config=cfg, progress=False, cache_dir=a.cache,
+                     note=f"Stage 2 fine-tuned from {a.model} (lr {a.lr_stage2:g}, {a.epochs_stage2} epochs).")
+        refit_classifier(a.out, classifier_train_dirs(a.data), a.out, val, ClassifierFitConfig(), cache_dir=a.cache)
+        return 0
+
     cfg = TrainConfig()
     over = {"epochs": a.epochs, "epochs_stage2": a.epochs_stage2, "triplets_per_epoch": a.triplets,
             "yaw_weight": a.yaw_weight, "threads": a.threads}
     cfg = replace(cfg, **{k: v for k, v in over.items() if v is not None})
-    train = [a.data / n for n, _, _ in TRAIN_WORLDS if (a.data / n / "meta.json").exists()]
-    val = [a.data / n for n, _, _ in VAL_WORLDS if (a.data / n / "meta.json").exists()]
     run_training(train, a.out, a.variant, val=val, config=cfg, progress=False, note=a.note,
                  cache_dir=a.cache, oreos_out=a.oreos_out, resume=a.resume)
     if a.variant != "oreos" and not a.no_classifier_refit:
