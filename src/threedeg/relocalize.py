@@ -60,10 +60,10 @@ class RelocalizerConfig:
     # pre-scored in one pass (refine.NearMapGrid: ~2 ms for 300 seeds) and registered best first, by
     # pre-score minus `descriptor_weight` per unit of descriptor distance beyond the nearest place's, at
     # most `max_attempts` of them. A weak descriptor then costs a registration or two, not the answer.
-    # Measured on all 496 queries of the unseen tunnel (benchmarks/bench_engine.py world, quiet machine;
-    # success / p95 ms): weight 0.5 with 10 attempts 0.956 / 47; 1.0 with 10 0.958 / 49, with 12
-    # 0.966 / 55, with 15 0.968 / 61; the engine before (top 10 by pre-score, then 5 of the next 90)
-    # 0.962 / ~160.
+    # Measured on all 496 queries of the unseen tunnel (benchmarks/bench_engine.py world, quiet machine,
+    # the model before the stage-2 fine-tune; success / p95 ms): weight 0.5 with 10 attempts 0.956 / 47;
+    # 1.0 with 10 0.958 / 49, with 12 0.966 / 55, with 15 0.968 / 61; the engine before (top 10 by
+    # pre-score, then 5 of the next 90) 0.962 / ~160. With the shipped model and 12: 0.970 / 48.
     candidate_pool: int = 100
     descriptor_weight: float = 1.0
     max_attempts: int = 12
@@ -85,12 +85,13 @@ class RelocalizerConfig:
     # other place it fits would be degenerate alike, so stop rather than register the remaining seeds.
     stop_when_degenerate: bool = True
     # Aliasing: a map that repeats itself (a symmetric corridor's two ends, identical junctions) can fit a
-    # scan equally well at two places. After a pose is accepted, up to `rival_attempts` of the best
-    # pre-scored seeds not yet registered that lie away from it (farther than rival_seed_m or turned more
-    # than rival_seed_deg: nearer ones converge to the same pose) are registered too; when another verified
-    # pose more than rival_m / rival_deg away fits at least `ambiguity_ratio` as well, the answer is
-    # "ambiguous", not localized. Measured (benchmarks/bench_aliasing.py): in a 300 m box corridor a scan
-    # near one end fits the other end turned 180° with a ratio of 1.00; correct poses in the
+    # scan equally well at two places. After a pose is accepted, up to `rival_attempts` seeds not yet
+    # registered that lie away from it (farther than rival_seed_m or turned more than rival_seed_deg:
+    # nearer ones converge to the same pose) are registered too (chosen as in _look_for_rivals); when
+    # another pose more than rival_m / rival_deg away fits at least `ambiguity_ratio` as well — verified, or
+    # rejected only for missing the fitness gate — the answer is "ambiguous", not localized. Measured
+    # (benchmarks/bench_aliasing.py): in a 300 m box corridor a scan near one end fits the other end turned
+    # 180° with a ratio of 1.00; correct poses in the
     # room-and-pillar mine had no verified rival. One rival registration keeps false accepts at 0 on both
     # benchmark worlds (seeds 0 and 1) and costs ~5 ms less per query than two.
     rival_attempts: int = 1
@@ -99,7 +100,8 @@ class RelocalizerConfig:
     rival_m: float = 1.0
     rival_deg: float = 10.0
     ambiguity_ratio: float = 0.95
-    # A rival seed is registered only if it overlaps the scan (pre-score) nearly as well as the accepted one:
+    # A rival seed is registered only if it overlaps the scan (exact share of probe points within
+    # prescore_m of the map) nearly as well as the accepted seed:
     # an alias that fits as well after registration fits about as well before it, and skipping the rest
     # keeps the common case to one or two registrations.
     rival_prescore_ratio: float = 0.8
