@@ -89,11 +89,11 @@ class RelocalizerConfig:
     # registered that lie away from it (farther than rival_seed_m or turned more than rival_seed_deg:
     # nearer ones converge to the same pose) are registered too (chosen as in _look_for_rivals); when
     # another pose more than rival_m / rival_deg away fits at least `ambiguity_ratio` as well — verified, or
-    # rejected only for missing the fitness gate — the answer is "ambiguous", not localized. Measured
+    # rejected with a fitness ≥ 0.8 — the answer is "ambiguous", not localized. Measured
     # (benchmarks/bench_aliasing.py): in a 300 m box corridor a scan near one end fits the other end turned
-    # 180° with a ratio of 1.00; correct poses in the
-    # room-and-pillar mine had no verified rival. One rival registration keeps false accepts at 0 on both
-    # benchmark worlds (seeds 0 and 1) and costs ~5 ms less per query than two.
+    # 180° with a ratio of 1.00; correct poses in the room-and-pillar mine had no verified rival. One rival
+    # registration keeps false accepts at 0 on both benchmark worlds (seeds 0 and 1) and costs ~5 ms less
+    # per query than two.
     rival_attempts: int = 1
     rival_seed_m: float = 4.0
     rival_seed_deg: float = 45.0
