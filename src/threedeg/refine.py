@@ -17,6 +17,7 @@ translation down in every direction).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import small_gicp
@@ -274,10 +275,19 @@ class NearMapGrid:
 class PreparedScan:
     cloud: small_gicp.PointCloud
     tree: small_gicp.KdTree
+    _probes: dict[int, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
 
-    @property
+    @cached_property
     def points(self) -> np.ndarray:
-        return self.cloud.points()[:, :3]
+        """(N, 3) downsampled points: read out of the cloud once (each ``cloud.points()`` is a copy), then
+        shared by every registration and verification of the query."""
+        return np.ascontiguousarray(self.cloud.points()[:, :3])
+
+    def probe(self, n: int) -> np.ndarray:
+        """``probe_points(self.points, n)``, computed once per n."""
+        if n not in self._probes:
+            self._probes[n] = probe_points(self.points, n)
+        return self._probes[n]
 
     def __len__(self) -> int:
         return self.cloud.size()
@@ -335,9 +345,7 @@ def verify(prepared: PreparedMap, scan: PreparedScan, pose: np.ndarray,
     pts = scan.points
     if len(pts) < config.min_scan_points:
         return Verification(0.0, float("inf"), False, reason="too-few-points")
-    moved = pts @ pose[:3, :3].T + pose[:3, 3]
-    d, plane, idx = prepared.nearest(moved, config.inlier_m)
-    inl = (d <= config.inlier_m) & (plane <= config.plane_m)
+    plane, idx, inl = _inliers(prepared, pts, pose, config)
     fitness = float(np.mean(inl))
     rmse = float(np.sqrt(np.mean(plane[inl] ** 2))) if inl.any() else float("inf")
     lam, axis = degeneracy(prepared.normals_of(idx[inl]))
@@ -353,6 +361,14 @@ def verify(prepared: PreparedMap, scan: PreparedScan, pose: np.ndarray,
     return Verification(fitness, rmse, not reason, lam, axis, reason)
 
 
+def _inliers(prepared: PreparedMap, points: np.ndarray, pose: np.ndarray, config: RefineConfig):
+    """(point-to-plane distance, nearest map point index, inlier mask) of sensor-frame ``points`` at ``pose``:
+    an inlier's nearest map point lies within inlier_m and it lies within plane_m of that point's plane."""
+    moved = points @ pose[:3, :3].T + pose[:3, 3]
+    d, plane, idx = prepared.nearest(moved, config.inlier_m)
+    return plane, idx, (d <= config.inlier_m) & (plane <= config.plane_m)
+
+
 def probe_points(points: np.ndarray, n: int) -> np.ndarray:
     """An evenly strided subset of n points (deterministic): what cheap overlap tests look at."""
     if len(points) <= n:
@@ -363,9 +379,7 @@ def probe_points(points: np.ndarray, n: int) -> np.ndarray:
 def probe_fitness(prepared: PreparedMap, probe: np.ndarray, pose: np.ndarray,
                   config: RefineConfig = RefineConfig()) -> float:
     """``verify``'s inlier fraction on a few points only (a few hundred: ~0.2 ms)."""
-    moved = probe @ pose[:3, :3].T + pose[:3, 3]
-    d, plane, _ = prepared.nearest(moved, config.inlier_m)
-    return float(np.mean((d <= config.inlier_m) & (plane <= config.plane_m)))
+    return float(np.mean(_inliers(prepared, probe, pose, config)[2]))
 
 
 def refine(prepared: PreparedMap, scan: PreparedScan, T0: np.ndarray, descriptor_distance: float = 0.0,
@@ -384,7 +398,7 @@ def refine(prepared: PreparedMap, scan: PreparedScan, T0: np.ndarray, descriptor
         dist = stage.max_correspondence_m or config.coarse_threshold(descriptor_distance)
         source = scan.cloud
         if give_up_below > 0 and stage.registration_type.upper() != "VGICP":
-            early = probe_fitness(prepared, probe_points(scan.points, 300), T, config)
+            early = probe_fitness(prepared, scan.probe(300), T, config)
             if early < give_up_below:
                 return RefineOutcome(T, False, Verification(early, float("inf"), False, reason="low-fitness"),
                                      iterations)

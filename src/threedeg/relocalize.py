@@ -25,7 +25,7 @@ import numpy as np
 
 from threedeg.database import PlaceDatabase, floor_height
 from threedeg.errors import InputError
-from threedeg.geometry import pose_to_tum, wrap_angle, yaw_of
+from threedeg.geometry import pose_to_tum, wrap_angle, yaw_of, yaw_poses
 from threedeg.model.yaw import correlation_from_spectra, spectra, yaw_from_correlation
 from threedeg.refine import (
     PaperRefineConfig,
@@ -33,7 +33,6 @@ from threedeg.refine import (
     RefineOutcome,
     Verification,
     prepare_scan,
-    probe_points,
     refine,
     refine_paper,
     relative_pose_error,
@@ -52,7 +51,7 @@ class RelocalizerConfig:
     min_points: int = 100  # a cleaned scan with fewer points in range is bad input
     use_second_yaw: bool = True
     # Pre-scoring of the hypotheses at T0: share of `prescore_points` scan points with a map point within
-    # `prescore_m` (wide enough for a seed a place spacing and a few degrees off).
+    # about `prescore_m` (refine.NearMapGrid; wide enough for a seed a place spacing and a few degrees off).
     prescore_points: int = 300
     prescore_m: float = 1.0
     min_prescore: float = 0.25  # below this a seed is hopeless: stop trying
@@ -294,7 +293,7 @@ class Relocalizer:
         t1 = time.perf_counter()
 
         scan = prepare_scan(obs.points, self.refine_config)
-        probe = probe_points(scan.points, self.config.prescore_points)
+        probe = scan.probe(self.config.prescore_points)
         search = _Search()
         self._try(obs, scan, probe, idx, dist, yaw, second, candidates, self.config.max_attempts, search)
         if search.verified and self.config.rival_attempts > 0:
@@ -346,7 +345,7 @@ class Relocalizer:
         db = self.db
         # Hypotheses: every place's yaw, its half turn (corridors look alike from both ends) and the
         # model's second yaw peak. Each is pre-scored by how much of the scan lands near the map at T0
-        # (cheap: a few hundred points, one bounded nearest-neighbour query), and registered best first.
+        # (cheap: a few hundred points, one grid lookup each), and registered best first.
         # Built for all places at once (a pool of 100 places has ~300 hypotheses): per rank y, y + π, then
         # the second peak where it differs from both by more than 20° (in a corridor the second peak is
         # often the half turn itself, and registering it twice wasted an attempt).
@@ -359,12 +358,7 @@ class Relocalizer:
             use[:, 2] = (np.abs(wrap_angle(second - yaw)) > apart) & (np.abs(wrap_angle(second - yaw - np.pi)) > apart)
         ranks = np.nonzero(use)[0]
         angles = angles[use]
-        turn = np.zeros((len(angles), 4, 4))
-        turn[:, 0, 0] = turn[:, 1, 1] = np.cos(angles)
-        turn[:, 1, 0] = np.sin(angles)
-        turn[:, 0, 1] = -turn[:, 1, 0]
-        turn[:, 2, 2] = turn[:, 3, 3] = 1.0
-        seeds = db.poses[np.asarray(idx)[ranks]] @ turn
+        seeds = db.poses[np.asarray(idx)[ranks]] @ yaw_poses(angles)
         seeds[:, 2, 3] += self._height_offsets(obs, np.asarray(idx))[ranks]
         hypotheses = list(zip(ranks.tolist(), seeds))  # (rank, T0)
         scores = _prescore(self.prepared, probe, seeds, self.config.prescore_m)
