@@ -20,11 +20,20 @@ def make_pose(rotation: np.ndarray | Rotation | None = None, translation=None) -
 
 def yaw_pose(yaw_rad: float, translation=(0.0, 0.0, 0.0)) -> np.ndarray:
     """Pose with a rotation about z by ``yaw_rad`` (R_z) and a translation."""
-    # Built directly: scipy's Rotation costs ~40 µs a call, and a query builds a pose per yaw hypothesis.
-    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
-    T = np.eye(4)
-    T[:2, :2] = ((c, -s), (s, c))
+    T = yaw_poses(np.array([yaw_rad], dtype=float))[0]
     T[:3, 3] = np.asarray(translation, dtype=float)
+    return T
+
+
+def yaw_poses(yaw_rad: np.ndarray) -> np.ndarray:
+    """(H, 4, 4) rotations about z by each of ``yaw_rad`` (H,). Built directly: scipy's Rotation costs
+    ~40 µs a call, and a query turns a few hundred seeds."""
+    a = np.asarray(yaw_rad, dtype=float).reshape(-1)
+    T = np.zeros((len(a), 4, 4))
+    T[:, 0, 0] = T[:, 1, 1] = np.cos(a)
+    T[:, 1, 0] = np.sin(a)
+    T[:, 0, 1] = -T[:, 1, 0]
+    T[:, 2, 2] = T[:, 3, 3] = 1.0
     return T
 
 
