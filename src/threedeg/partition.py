@@ -202,17 +202,15 @@ class CellIndex:
         brk = np.flatnonzero(np.diff(pos) != 1)
         return self.starts[pos[np.concatenate([[0], brk + 1])]], self.ends[pos[np.append(brk, len(pos) - 1)]]
 
-    def box(self, centre: np.ndarray, outer: float, inner: float = 0.0) -> np.ndarray:
-        """(3, M) points of the slices of ``runs``, in storage order (a view when they are one slice)."""
-        run_s, run_e = self.runs(centre, outer, inner)
+    def _gather(self, run_s: np.ndarray, run_e: np.ndarray) -> np.ndarray:
+        """(3, M) points of the slices ``runs`` gave, in storage order (a view when they are one slice)."""
         if len(run_s) == 1:
             return self.xyz[:, run_s[0]:run_e[0]]
         return np.concatenate([self.xyz[:, s:e] for s, e in zip(run_s.tolist(), run_e.tolist())] or
                               [self.xyz[:, :0]], axis=1)
 
-    def _crop(self, centre: np.ndarray, inner: float, outer: float):
-        """(3, M) p − centre (float32) of the points of ``runs``, and the indices of those in the shell."""
-        run_s, run_e = self.runs(centre, outer, inner)
+    def _centred(self, run_s: np.ndarray, run_e: np.ndarray, centre: np.ndarray, inner: float, outer: float):
+        """(3, M) p − centre (float32) of the points of those slices, and the indices of those in the shell."""
         c = np.asarray(centre).astype(np.float32)[:, None]
         d = np.empty((3, int(np.sum(run_e - run_s))), np.float32)
         at = 0
@@ -225,15 +223,11 @@ class CellIndex:
             within &= d2 >= inner * inner
         return d, np.flatnonzero(within)
 
-    def shell(self, centre: np.ndarray, inner: float, outer: float):
-        """(dx, dy, dz) = p − centre (float32 rows) of the points with inner ≤ ‖p − centre‖ < outer."""
-        d, keep = self._crop(centre, inner, outer)
-        return d[0].take(keep), d[1].take(keep), d[2].take(keep)
-
     def ball(self, centre: np.ndarray, inner: float, outer: float) -> np.ndarray:
         """Points with inner ≤ ‖p − centre‖ < outer, (M, 3) float32."""
-        _, keep = self._crop(centre, inner, outer)
-        return np.ascontiguousarray(self.box(centre, outer, inner).take(keep, axis=1).T)
+        run_s, run_e = self.runs(centre, outer, inner)
+        _, keep = self._centred(run_s, run_e, centre, inner, outer)
+        return np.ascontiguousarray(self._gather(run_s, run_e).take(keep, axis=1).T)
 
 
 class MapPartitioner:
