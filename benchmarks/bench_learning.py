@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from threedeg.model.metrics import classifier_recall, recall_and_yaw, roll_queries
+from threedeg.model.metrics import classifier_recall, confusion, recall_and_yaw, roll_queries
 from threedeg.model.runtime import DescriptorModel
 from threedeg.train.data import load_sequence_images
 from threedeg.train.recipe import VAL_WORLDS
@@ -80,10 +80,8 @@ def evaluate_variant(model: DescriptorModel, seqs, rolled: bool, seed: int = 123
     if probs:  # where the classifier fails: per held-out world, and the pooled confusion matrix
         out["classifier_per_world"] = {s.name: classifier_recall(p, lab)["classifier_recall"]
                                        for s, p, lab in zip(seqs, probs, labels)}
-        lab, pred = np.concatenate(labels), np.argmax(np.concatenate(probs), axis=1)
-        conf = np.zeros((3, 3), int)
-        np.add.at(conf, (lab[lab >= 0], pred[lab >= 0]), 1)
-        out["classifier_confusion"] = conf.tolist()
+        out["classifier_confusion"] = confusion(np.argmax(np.concatenate(probs), axis=1),
+                                                np.concatenate(labels)).tolist()
     return out
 
 

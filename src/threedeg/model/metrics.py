@@ -63,6 +63,14 @@ def classifier_recall(probs: np.ndarray | None, labels: np.ndarray, n_classes: i
             "classifier_recall_per_class": per}
 
 
+def confusion(pred: np.ndarray, labels: np.ndarray, n_classes: int = 3) -> np.ndarray:
+    """(n, n) counts, rows the true class, columns the predicted one; unknown labels (−1) left out."""
+    ok = labels >= 0
+    m = np.zeros((n_classes, n_classes), np.int64)
+    np.add.at(m, (labels[ok], pred[ok]), 1)
+    return m
+
+
 def roll_queries(images: np.ndarray, poses: np.ndarray, rng: np.random.Generator):
     """Random yaw per query as a column roll; returns (images, poses) with the poses turned to match.
 

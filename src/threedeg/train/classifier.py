@@ -28,7 +28,7 @@ import numpy as np
 
 from threedeg.errors import InputError
 from threedeg.model.config import CLASSES
-from threedeg.model.metrics import classifier_recall
+from threedeg.model.metrics import classifier_recall, confusion
 from threedeg.train.data import SequenceImages, check_lidar, load_sequence_images, open_training_sequence
 
 
@@ -98,14 +98,6 @@ def describe_sequences(model, seqs: Sequence[SequenceImages], yaw_rolls: int = 0
     return LabelledQ(np.concatenate(qs).astype(np.float32), np.concatenate(labels), np.concatenate(is_scan),
                      np.concatenate(seq_id), [s.name for s in seqs],
                      None if any(p is None for p in probs) else np.concatenate(probs))
-
-
-def confusion(pred: np.ndarray, labels: np.ndarray, n_classes: int = len(CLASSES)) -> np.ndarray:
-    """(n, n) counts, rows the true class, columns the predicted one; unknown labels (−1) left out."""
-    ok = labels >= 0
-    m = np.zeros((n_classes, n_classes), np.int64)
-    np.add.at(m, (labels[ok], pred[ok]), 1)
-    return m
 
 
 def scores_summary(probs: np.ndarray, labels: np.ndarray) -> dict:
