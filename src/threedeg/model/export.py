@@ -128,21 +128,26 @@ def export_onnx(model: ThreeDEG, spec: RangeImageSpec, folder: Path) -> dict[str
         return _export_onnx(model, spec, folder, ort)
 
 
-def _export_onnx(model: ThreeDEG, spec: RangeImageSpec, folder: Path, ort) -> dict[str, float]:
-    model = model.eval().cpu()
-    diffs = {}
+def _export_descriptor(net, spec: RangeImageSpec, folder: Path, ort):
+    """Write folder/descriptor.onnx (3deg-eq as its faster rewrite); (max |ONNX − torch|, q, w) on random images."""
     imgs = _random_images(spec, 3)
-    reference = _Descriptor(model.descriptor)
-    desc = (_EquivariantDescriptor(model.descriptor) if _EquivariantDescriptor.supports(model.descriptor)
-            else reference)
+    reference = _Descriptor(net)
+    desc = _EquivariantDescriptor(net) if _EquivariantDescriptor.supports(net) else reference
     path = folder / "descriptor.onnx"
     torch.onnx.export(desc, (imgs,), str(path), input_names=["image"], output_names=["q", "w"],
                       dynamic_axes={"image": {0: "batch"}, "q": {0: "batch"}, "w": {0: "batch"}},
                       opset_version=OPSET, dynamo=False)
     with torch.no_grad():
         q, w = reference(imgs)  # the graph is checked against the training network, not the rewrite
-    diffs["descriptor.onnx"] = _check(ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]),
-                                      {"image": imgs}, [q.numpy(), w.numpy()], path.name)
+    diff = _check(ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]),
+                  {"image": imgs}, [q.numpy(), w.numpy()], path.name)
+    return diff, q, w
+
+
+def _export_onnx(model: ThreeDEG, spec: RangeImageSpec, folder: Path, ort) -> dict[str, float]:
+    model = model.eval().cpu()
+    diffs = {}
+    diffs["descriptor.onnx"], q, w = _export_descriptor(model.descriptor, spec, folder, ort)
     if model.yaw_head is not None:
         path = folder / "yaw_head.onnx"
         torch.onnx.export(model.yaw_head, (w, w.flip(0)), str(path), input_names=["w_query", "w_candidate"],
@@ -261,17 +266,7 @@ def reexport_descriptor(src: Path, out: Path) -> dict:
                 shutil.copy2(f, tmp / f.name)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            net = model.descriptor
-            desc = _EquivariantDescriptor(net) if _EquivariantDescriptor.supports(net) else _Descriptor(net)
-            imgs = _random_images(mcfg.spec, 3)
-            path = tmp / "descriptor.onnx"
-            torch.onnx.export(desc, (imgs,), str(path), input_names=["image"], output_names=["q", "w"],
-                              dynamic_axes={"image": {0: "batch"}, "q": {0: "batch"}, "w": {0: "batch"}},
-                              opset_version=OPSET, dynamo=False)
-            with torch.no_grad():
-                q, w = net(imgs)
-            diff = _check(ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]),
-                          {"image": imgs}, [q.numpy(), w.numpy()], path.name)
+            diff = _export_descriptor(model.descriptor, mcfg.spec, tmp, ort)[0]
         config = {k: v for k, v in cfg.items() if k != "files"}
         config["onnx_max_abs_diff"] = {**cfg.get("onnx_max_abs_diff", {}), "descriptor.onnx": diff}
         config = write_manifest(tmp, config)
