@@ -15,7 +15,8 @@ from threedeg.model.networks import ThreeDEG  # noqa: E402
 from threedeg.model.runtime import DescriptorModel  # noqa: E402
 from threedeg.train.command import cmd_train, run_training  # noqa: E402
 from threedeg.train.data import load_sequence_images  # noqa: E402
-from threedeg.train.loop import TrainConfig, TripletObjective, train  # noqa: E402
+from threedeg.model.losses import yaw_loss  # noqa: E402
+from threedeg.train.loop import TrainConfig, TripletObjective, roll_range, train  # noqa: E402
 from threedeg.train.sampling import TripletPool  # noqa: E402
 from threedeg.train.synthetic import make_synthetic_sequence  # noqa: E402
 
@@ -67,6 +68,68 @@ def test_sampling_positives_near_negatives_far_and_yaw_target(images):
     assert np.any(pool.balanced_slots(np.random.default_rng(0), 50) >= 0)
 
 
+def test_roll_curriculum_limits_the_rolls_and_keeps_the_yaw_target(images):
+    pool = TripletPool([images])
+    span = round(0.2 * COLS / 2)
+    tb = pool.sample(np.random.default_rng(2), np.arange(min(40, len(pool))), hard=False, roll_max=0.2)
+    assert np.all(np.abs(tb.anchor_shift) <= span) and np.any(tb.anchor_shift != 0)
+    for i, k in enumerate(np.arange(min(40, len(pool)))):
+        a = pool.anchors[k]
+        cands = np.r_[pool.pos_map[k], pool.pos_scan[k]]
+        rel = np.array([yaw_of(invert(pool.poses[j]) @ pool.poses[a]) for j in cands])
+        # δθ = relative yaw + (k_a − k_p)·2π/W with both rolls within ±span.
+        assert np.min(np.abs(wrap_angle(tb.delta_theta[i] - rel))) <= 2 * span * 2 * np.pi / COLS + 1e-5
+
+
+def test_roll_range_schedule():
+    cfg = TrainConfig(epochs=4, yaw_curriculum_start=0.1, yaw_curriculum_share=0.5)
+    head = ThreeDEG(small("3deg"), 16, COLS)
+    eq = ThreeDEG(small("3deg-eq"), 16, COLS)
+    assert roll_range(head, cfg, 1, 0, 10) == pytest.approx(0.1)
+    assert roll_range(head, cfg, 1, 10, 10) == pytest.approx(0.55)  # half way through the 20-step ramp
+    assert roll_range(head, cfg, 1, 20, 10) == 1.0 and roll_range(head, cfg, 2, 0, 10) == 1.0
+    assert roll_range(eq, cfg, 1, 0, 10) == 1.0  # the correlation needs no curriculum
+    assert roll_range(head, replace(cfg, yaw_curriculum_start=1.0), 1, 0, 10) == 1.0  # the paper
+
+
+def test_yaw_head_learns_with_the_roll_curriculum_not_without(images):
+    """The paper's head on pairs of an image and a rolled copy (exact target): with rolls from the whole circle
+    from the first step it stays at the (0, 0) saddle (loss 0.5, a guess); with the curriculum it learns."""
+    imgs = images.scan_images[:8].astype(np.float32)
+    fresh = np.random.default_rng(99)
+    test_ka, test_kp = fresh.integers(0, COLS, 128), fresh.integers(0, COLS, 128)
+    test_idx = fresh.integers(0, len(imgs), 128)
+    steps, cfg = 250, TrainConfig(epochs=1, yaw_curriculum_start=0.1, yaw_curriculum_share=0.5)
+
+    def pairs(idx, ka, kp):
+        a = np.stack([np.roll(imgs[i], k, axis=1) for i, k in zip(idx, ka)])
+        p = np.stack([np.roll(imgs[i], k, axis=1) for i, k in zip(idx, kp)])
+        return torch.from_numpy(a), torch.from_numpy(p), torch.tensor((ka - kp) * 2 * np.pi / COLS).float()
+
+    def trained_error(curriculum: bool) -> float:
+        torch.manual_seed(0)
+        model = ThreeDEG(small("3deg"), 16, COLS)
+        opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+        rng = np.random.default_rng(0)
+        for step in range(steps):
+            span = round(roll_range(model, cfg, 1, step, steps) * COLS / 2) if curriculum else COLS // 2
+            a, p, delta = pairs(rng.integers(0, len(imgs), 32), rng.integers(-span, span + 1, 32),
+                                rng.integers(-span, span + 1, 32))
+            _, w = model.descriptor(torch.cat([a, p]))
+            loss = yaw_loss(model.yaw_head(w[:32], w[32:]), delta)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            a, p, delta = pairs(test_idx, test_ka, test_kp)
+            out = model.yaw_head(model.descriptor(a)[1], model.descriptor(p)[1])
+        est = torch.atan2(out[:, 1], out[:, 0])
+        return float(np.degrees(np.abs(wrap_angle((est - delta).numpy())).mean()))
+
+    with_curriculum, without = trained_error(True), trained_error(False)
+    assert with_curriculum < 20.0 and without > 45.0, (with_curriculum, without)
+
+
 @pytest.mark.parametrize("variant", ["3deg", "3deg-eq"])
 def test_few_steps_lower_the_loss(images, variant):
     torch.manual_seed(0)
@@ -91,7 +154,10 @@ def test_yaw_augmented_training_makes_q_shift_tolerant(images):
     """3deg learns invariance from augmentation: q(image) and q(rolled image) get close (vs far places)."""
     torch.manual_seed(0)
     model = ThreeDEG(small("3deg"), 16, COLS)
-    cfg = TrainConfig(epochs=8, epochs_stage2=0, triplets_per_epoch=384, batch=32, lr=1e-3, threads=1)
+    # Rolls from the whole circle from the first step (the paper's sampling): this is about augmentation
+    # teaching q; the yaw head's roll curriculum (narrow rolls first) is tested on its own below.
+    cfg = TrainConfig(epochs=8, epochs_stage2=0, triplets_per_epoch=384, batch=32, lr=1e-3, threads=1,
+                      yaw_curriculum_start=1.0)
 
     def gap():
         model.eval()

@@ -49,6 +49,14 @@ class TrainConfig:
     cls_weight: float = 1.0
     corr_temperature: float = 0.05
     hard_after: float = 0.5  # share of stage-1 epochs with easy negatives before the switch to 3–6 m
+    # Yaw-head curriculum (oreos/3deg only; 3deg-eq's correlation is exactly equivariant and needs none):
+    # stage 1 starts with rolls within ±start·180° and widens them linearly to any roll over `share` of its
+    # steps. The head maps (w_query, w_candidate) to (cos δθ, sin δθ); with any roll from the start, the
+    # target has zero mean given either input alone, so the gradient at initialisation carries no signal and
+    # the loss sat at 0.500 for whole trainings. benchmarks/bench_yaw_head.py measures it on a few images
+    # (any roll: loss 0.50 after 400 steps; start 0.1: MAE 2.6° at any roll after 1000). start = 1 is the paper.
+    yaw_curriculum_start: float = 0.1
+    yaw_curriculum_share: float = 0.5
     seed: int = 0
     threads: int = 2
     val_seed: int = 1234
@@ -184,6 +192,15 @@ def _make_optimizer(model: ThreeDEG, stage: int, cfg: TrainConfig):
     return torch.optim.Adam([{"params": rest, "lr": cfg.lr_stage2}, {"params": cls, "lr": cfg.lr_classifier}])
 
 
+def roll_range(model: ThreeDEG, cfg: TrainConfig, stage: int, step: int, steps_per_epoch: int) -> float:
+    """The yaw augmentation's range (fraction of ±180°) at a global step of the curriculum."""
+    if model.yaw_head is None or stage != 1 or cfg.yaw_curriculum_start >= 1.0:
+        return 1.0
+    ramp = max(1.0, cfg.yaw_curriculum_share * cfg.epochs * steps_per_epoch)
+    start = cfg.yaw_curriculum_start
+    return min(1.0, start + (1.0 - start) * step / ramp)
+
+
 # -- the loop ---------------------------------------------------------------------------------------------
 def train(model: ThreeDEG, mcfg: ModelConfig, train_seqs: list[SequenceImages], val_seqs: list[SequenceImages],
           cfg: TrainConfig, device: str = "auto", checkpoint_dir: Path | None = None, resume: bool = False,
@@ -241,10 +258,10 @@ def train(model: ThreeDEG, mcfg: ModelConfig, train_seqs: list[SequenceImages], 
             t0 = time.perf_counter()
             model.train()
             sums: dict[str, float] = {}
-            for _ in range(steps):
+            for step in range(steps):
                 slots = (pool.balanced_slots(rng, cfg.batch) if stage == 2
                          else rng.integers(0, len(pool), cfg.batch))
-                tb = pool.sample(rng, slots, hard)
+                tb = pool.sample(rng, slots, hard, roll_range(model, cfg, stage, epoch * steps + step, steps))
                 def t(x):
                     return torch.from_numpy(np.ascontiguousarray(x)).to(dev)
                 loss, parts = objective(t(tb.anchor), t(tb.positive), t(tb.negative), t(tb.delta_theta),

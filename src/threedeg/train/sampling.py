@@ -5,6 +5,9 @@ time — or other scans); negatives lie beyond 3 m ("easy", any distance, or "ha
 rolled by a random number of columns (an exact yaw rotation for this projection, threedeg.projection), and
 the yaw target δθ (T_positive_anchor ≈ R_z(δθ)) follows the rolls:
 rolling the anchor by k_a and the positive by k_p turns δθ into δθ + (k_a − k_p)·2π/W.
+
+The rolls may be limited to ±roll_max·180° (the yaw-head curriculum of threedeg.train.loop): with any roll
+from the first step, the paper's yaw head never leaves the saddle where it answers (0, 0).
 """
 
 from __future__ import annotations
@@ -89,8 +92,9 @@ class TripletPool:
                 return j
         return int(rng.integers(len(self.images)))
 
-    def sample(self, rng: np.random.Generator, anchor_slots: np.ndarray, hard: bool) -> TripletBatch:
-        """One batch for the given anchor slots (indices into self.anchors)."""
+    def sample(self, rng: np.random.Generator, anchor_slots: np.ndarray, hard: bool,
+               roll_max: float = 1.0) -> TripletBatch:
+        """One batch for the given anchor slots (indices into self.anchors); rolls within ±roll_max·180°."""
         cfg = self.config
         pos, neg = [], []
         for k in anchor_slots:
@@ -100,8 +104,11 @@ class TripletPool:
         a_idx, p_idx, n_idx = self.anchors[anchor_slots], np.array(pos), np.array(neg)
         b = len(a_idx)
         rel = np.array([yaw_of(invert(self.poses[p]) @ self.poses[a]) for a, p in zip(a_idx, p_idx)])
-        if cfg.yaw_augment:
+        if cfg.yaw_augment and roll_max >= 1.0:
             ka, kp, kn = (rng.integers(0, self.cols, b) for _ in range(3))
+        elif cfg.yaw_augment:
+            span = round(roll_max * self.cols / 2)
+            ka, kp, kn = (rng.integers(-span, span + 1, b) for _ in range(3))
         else:
             ka = kp = kn = np.zeros(b, np.int64)
         def roll(imgs, ks):
