@@ -11,7 +11,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +24,11 @@ from threedeg.model.config import CLASSES
 from threedeg.partition import MapPartitioner, PartitionConfig
 from threedeg.projection import RangeImageSpec, project
 
-CACHE_VERSION = 1
+# Bumped whenever the images of the same files and settings would change. 2: the key also holds the partition
+# settings; caches of version 1 were made by an earlier partitioner whose submaps left 16 % of the pixels
+# empty (val-tunnel-5: 84 % valid vs 99 % from the partitioner the database uses), so a model trained and
+# validated on them met other submaps at run time.
+CACHE_VERSION = 2
 
 
 @dataclass
@@ -70,10 +74,11 @@ def check_lidar(seq: Sequence, lidar: LidarModel, what: str = "the model") -> No
                          f"({seq.lidar.beams} beams) but {what} is for '{lidar.name}' ({lidar.beams} beams)")
 
 
-def _cache_key(root: Path, spec: RangeImageSpec) -> str:
+def _cache_key(root: Path, spec: RangeImageSpec, partition: PartitionConfig) -> str:
+    part = {k: v for k, v in asdict(partition).items() if k != "workers"}
     h = hashlib.sha256()
-    h.update(json.dumps({"v": CACHE_VERSION, "spec": spec.to_dict(), "root": str(root.resolve())},
-                        sort_keys=True).encode())
+    h.update(json.dumps({"v": CACHE_VERSION, "spec": spec.to_dict(), "root": str(root.resolve()),
+                         "partition": part}, sort_keys=True).encode())
     for name in ("map.pcd", "map_trajectory.tum", "scans.tum", "labels.csv"):
         p = root / name
         if p.exists():
@@ -111,13 +116,15 @@ def read_map_labels(root: Path, n_places: int) -> np.ndarray | None:
 
 
 def load_sequence_images(root: Path, spec: RangeImageSpec, cache_dir: Path | None = None,
-                         workers: int = 2) -> SequenceImages:
-    """Images of one sequence (from the cache when present). No pickle anywhere."""
+                         workers: int = 2, partition: PartitionConfig | None = None) -> SequenceImages:
+    """Images of one sequence (from the cache when present), submaps cut as the database cuts them
+    (`partition`, default PartitionConfig()). No pickle anywhere."""
     root = Path(root)
     seq = open_training_sequence(root)
+    partition = replace(partition or PartitionConfig(), workers=workers)
     cache = None
     if cache_dir is not None:
-        cache = Path(cache_dir) / f"{root.name}-{_cache_key(root, spec)}.npz"
+        cache = Path(cache_dir) / f"{root.name}-{_cache_key(root, spec, partition)}.npz"
         if cache.exists():
             with np.load(cache, allow_pickle=False) as z:
                 out = SequenceImages(root.name, *(z[k] for k in ("scan_images", "scan_poses", "scan_labels",
@@ -133,7 +140,7 @@ def load_sequence_images(root: Path, spec: RangeImageSpec, cache_dir: Path | Non
         scan_labels = np.array([CLASSES.index(lab) for lab in seq.labels], np.int64)
     else:
         scan_labels = np.full(len(seq), -1, np.int64)
-    part = MapPartitioner(seq.map.xyz, seq.lidar, PartitionConfig(workers=workers))
+    part = MapPartitioner(seq.map.xyz, seq.lidar, partition)
     map_poses = seq.map_trajectory.poses
     map_images = np.stack([project(s, spec) for s in part.submaps(map_poses)])
     map_labels = read_map_labels(root, len(map_poses))
