@@ -11,11 +11,12 @@ torch = pytest.importorskip("torch")
 from threedeg.errors import InputError  # noqa: E402
 from threedeg.geometry import invert, wrap_angle, yaw_of  # noqa: E402
 from threedeg.model.config import NetConfig, default_net_config, default_spec  # noqa: E402
+from threedeg.model.losses import yaw_loss  # noqa: E402
 from threedeg.model.networks import ThreeDEG  # noqa: E402
 from threedeg.model.runtime import DescriptorModel  # noqa: E402
+from threedeg.partition import PartitionConfig  # noqa: E402
 from threedeg.train.command import cmd_train, run_training  # noqa: E402
 from threedeg.train.data import load_sequence_images  # noqa: E402
-from threedeg.model.losses import yaw_loss  # noqa: E402
 from threedeg.train.loop import TrainConfig, TripletObjective, roll_range, train  # noqa: E402
 from threedeg.train.sampling import TripletPool  # noqa: E402
 from threedeg.train.synthetic import make_synthetic_sequence  # noqa: E402
@@ -66,6 +67,16 @@ def test_sampling_positives_near_negatives_far_and_yaw_target(images):
         yaws = [wrap_angle(yaw_of(invert(pool_plain.poses[j]) @ pool_plain.poses[a])) for j in cands]
         assert np.min(np.abs(wrap_angle(np.array(yaws) - tb.delta_theta[i]))) < 1e-5
     assert np.any(pool.balanced_slots(np.random.default_rng(0), 50) >= 0)
+
+
+def test_image_cache_is_keyed_by_the_partition(world, tmp_path):
+    """Submaps cut with other settings are other images: they get their own cache file, not the old one."""
+    spec = default_spec("vlp16", COLS)
+    a = load_sequence_images(world, spec, tmp_path)
+    b = load_sequence_images(world, spec, tmp_path, partition=PartitionConfig(radius_m=10.0))
+    assert len(list(tmp_path.glob("*.npz"))) == 2
+    assert b.map_images.max() <= 10.0 + 1e-3 < a.map_images.max()
+    assert np.array_equal(load_sequence_images(world, spec, tmp_path).map_images, a.map_images)  # cached
 
 
 def test_roll_curriculum_limits_the_rolls_and_keeps_the_yaw_target(images):
