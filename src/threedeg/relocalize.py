@@ -90,10 +90,12 @@ class RelocalizerConfig:
     # another pose more than rival_m / rival_deg away fits at least `ambiguity_ratio` as well — verified, or
     # rejected with a fitness ≥ 0.8 — the answer is "ambiguous", not localized. Measured
     # (benchmarks/bench_aliasing.py): in a 300 m box corridor a scan near one end fits the other end turned
-    # 180° with a ratio of 1.00; correct poses in the room-and-pillar mine had no verified rival. One rival
-    # registration keeps false accepts at 0 on both benchmark worlds (seeds 0 and 1) and costs ~5 ms less
-    # per query than two.
-    rival_attempts: int = 1
+    # 180° with a ratio of 1.00; correct poses in the room-and-pillar mine had no verified rival. Two rival
+    # registrations: with one, the model trained longer (13 Dec, R@1 0.63) accepted the far end of the
+    # straight corridor once (seed 1, 1 of 60; ambiguity 0.999 offline); with two, 0 false accepts on both
+    # worlds and seeds, at 2.05 instead of 1.75 registrations per query and the same median / p95
+    # (20.2 / 32.1 ms vs 20.7 / 31.4 ms, bench_engine.py, 120 queries).
+    rival_attempts: int = 2
     rival_seed_m: float = 4.0
     rival_seed_deg: float = 45.0
     rival_m: float = 1.0

@@ -5,8 +5,12 @@
     python -m threedeg.train.recipe classifier DATA_DIR MODEL_DIR --out OUT   # re-fit the classifier alone
     python -m threedeg.train.recipe finetune DATA_DIR MODEL_DIR OUT   # stage 2 again from a model, then re-fit
 
-The shipped model is `train` (3deg-eq), then `finetune` of that (5 stage-2 epochs at lr 1e-4), whose last step
-re-fits the classifier; its card lists the settings of each step.
+The shipped model is `train --variant 3deg-eq --epochs 8 --epochs-stage2 3 --triplets 4096` (21 min of epochs on
+2 cores), then `finetune` of that (5 stage-2 epochs at lr 1e-4), whose last step re-fits the classifier; its card
+lists the settings of each step. The paper's networks for comparison: `train --variant 3deg --epochs 8
+--epochs-stage2 2 --triplets 8192 --oreos-out OREOS_DIR` (its yaw head needs the roll curriculum of
+threedeg.train.loop, on by default). Image caches (--cache) are keyed by the partition settings
+(threedeg.train.data.CACHE_VERSION), so the network sees the submaps the database will cut.
 
 Validation worlds are never trained on: other seeds of the procedural presets (new layouts) and a real
 mine mesh (GM-KUM) that no training world comes from.
