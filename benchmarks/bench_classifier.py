@@ -8,9 +8,11 @@ smoothing, multi-class hinge) and scored on the held-out worlds' scans (threedeg
 Printed: the model's own classifier; the re-fit on the descriptor's training worlds alone and with the
 classifier's extra worlds (recipe.CLASSIFIER_WORLDS), each over several seeds (mean ± std of macro recall,
 per class, per world) with confusion matrices; each --also folder added on its own; with --sweep, a
-one-factor-at-a-time sweep of the head's settings (on the shipped data: training + classifier worlds).
-Held-out figures are the only ones here: choosing settings by them would overfit the held-out set, so the
-shipped settings are ClassifierFitConfig's defaults (the paper's recipe, not tuned on these worlds).
+one-factor-at-a-time sweep of the head's settings (on the shipped data: training + classifier worlds); with
+--cv, leave-one-training-world-out cross-validation of such settings, which never looks at the held-out worlds
+(the way ClassifierFitConfig's defaults are chosen).
+Apart from --cv, held-out figures are the only ones here: choosing settings by them would overfit the held-out
+set, so ClassifierFitConfig's defaults are chosen by --cv alone.
 """
 
 from __future__ import annotations
@@ -39,20 +41,25 @@ from threedeg.train.data import load_sequence_images
 from threedeg.train.recipe import CLASSIFIER_SKIP, CLASSIFIER_WORLDS, TRAIN_WORLDS, VAL_WORLDS
 
 
-def fit_and_score(train, val, cfg: ClassifierFitConfig, seeds) -> dict:
+def fit_head(train, cfg: ClassifierFitConfig):
+    """A classifier head fitted on `train` (LabelledQ) with `cfg` (its seed included)."""
     import torch
 
     from threedeg.model.config import NetConfig
     from threedeg.model.networks import Classifier
 
     fit_on = train if cfg.use_map_places else train.scans()
+    torch.manual_seed(cfg.seed)
+    head = Classifier(replace(NetConfig(variant="3deg"), q_dim=train.q.shape[1], cls_hidden=cfg.hidden))
+    fit_classifier(head, fit_on.q, fit_on.labels, cfg)
+    return head
+
+
+def fit_and_score(train, val, cfg: ClassifierFitConfig, seeds) -> dict:
     runs = []
     for seed in seeds:
-        c = replace(cfg, seed=seed)
-        torch.manual_seed(seed)
-        head = Classifier(replace(NetConfig(variant="3deg"), q_dim=train.q.shape[1], cls_hidden=c.hidden))
         t0 = time.perf_counter()
-        fit_classifier(head, fit_on.q, fit_on.labels, c)
+        head = fit_head(train, replace(cfg, seed=seed))
         seconds = time.perf_counter() - t0
         probs = classifier_probs(head, val.q)
         r = scores_summary(probs, val.labels)
@@ -113,6 +120,8 @@ def main(argv=None) -> int:
     ap.add_argument("--also", type=Path, nargs="*", default=[], help="sequence folders to try as extra data")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--sweep", action="store_true")
+    ap.add_argument("--cv", action="store_true",
+                    help="leave-one-training-world-out cross-validation of the sweep's settings (no held-out data)")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
     model = DescriptorModel.load(a.model)
@@ -183,6 +192,22 @@ def main(argv=None) -> int:
                      {"label_smoothing": 0.3}, {"lr": 1e-3}, {"use_map_places": False}):
             r = results[f"sweep {over}"] = fit_and_score(sweep_on, val, replace(cfg, **over), seeds)
             show(f"  {json.dumps(over)}", r, len(seeds))
+    if a.cv:
+        cv_on = both if extra is not None else base
+        print(f"-- leave-one-world-out cross-validation on {', '.join(cv_on.names)} (mean macro recall over the "
+              "folds whose scans hold two classes or more; seed 0); held-out worlds not used")
+        for over in ({}, {"steps": 500}, {"steps": 6000}, {"hidden": 128}, {"dropout": 0.3}, {"dropout": 0.5},
+                     {"weight_decay": 1e-3}, {"hidden": 256, "steps": 4000, "dropout": 0.3}):
+            c, folds = replace(cfg, **over), []
+            for k in range(len(cv_on.names)):
+                test = cv_on.select((cv_on.sequence == k) & cv_on.is_scan & (cv_on.labels >= 0))
+                if len(np.unique(test.labels)) < 2:
+                    continue
+                head = fit_head(cv_on.select(cv_on.sequence != k), c)
+                folds.append(scores_summary(classifier_probs(head, test.q), test.labels)["macro_recall"])
+            results[f"cv {over}"] = {"macro_mean": float(np.mean(folds)), "folds": folds}
+            print(f"  {json.dumps(over) if over else 'defaults':<52} CV macro recall {np.mean(folds):.3f} "
+                  f"({len(folds)} folds)")
     if a.json:
         for r in results.values():
             r.pop("probs_first_seed", None)

@@ -42,7 +42,9 @@ class ClassifierFitConfig:
     batch: int = 96  # a third of each batch per class (class-balanced resampling)
     lr: float = 3e-3
     weight_decay: float = 0.0
-    dropout: float = 0.0  # on the hidden layer, training only (the exported graph has none)
+    # On the hidden layer, training only (the exported graph has none). 0.3 by `bench_classifier.py --cv` on the q
+    # of the model shipped on 13 Dec 18:40 (leave-one-world-out macro recall 0.822 vs 0.813 without; 0.5: 0.819).
+    dropout: float = 0.3
     label_smoothing: float = 0.1
     use_map_places: bool = True  # train on the map's submaps too (labelled from map_labels.csv)
     # Copies of each training image turned by a random yaw (a column roll, exact for this projection), for
