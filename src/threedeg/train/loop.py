@@ -53,8 +53,9 @@ class TrainConfig:
     # stage 1 starts with rolls within ±start·180° and widens them linearly to any roll over `share` of its
     # steps. The head maps (w_query, w_candidate) to (cos δθ, sin δθ); with any roll from the start, the
     # target has zero mean given either input alone, so the gradient at initialisation carries no signal and
-    # the loss sat at 0.500 for whole trainings. benchmarks/bench_yaw_head.py measures it on a few images
-    # (any roll: loss 0.50 after 400 steps; start 0.1: MAE 2.6° at any roll after 1000). start = 1 is the paper.
+    # the loss sat at 0.500 for whole trainings. `python benchmarks/bench_yaw_head.py --data DATA` (8 images,
+    # 1000 steps): any roll, loss 0.499 and MAE 86° on fresh any-roll pairs; start 0.1, loss 0.002 and MAE 1.9°.
+    # start = 1 is the paper's sampling.
     yaw_curriculum_start: float = 0.1
     yaw_curriculum_share: float = 0.5
     seed: int = 0
