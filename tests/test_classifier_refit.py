@@ -12,7 +12,7 @@ torch = pytest.importorskip("torch")
 
 from threedeg.errors import InputError  # noqa: E402
 from threedeg.model.config import CLASSES, default_spec  # noqa: E402
-from threedeg.model.export import load_model_folder  # noqa: E402
+from threedeg.model.export import load_model_folder, write_manifest  # noqa: E402
 from threedeg.model.losses import multiclass_hinge_loss  # noqa: E402
 from threedeg.model.runtime import DescriptorModel, sha256_file  # noqa: E402
 from threedeg.train.classifier import (  # noqa: E402
@@ -176,3 +176,18 @@ def test_refit_with_unlabelled_val_and_unlabelled_train(world, model_dir, tmp_pa
     with pytest.raises(InputError, match="fewer than two classes"):
         refit_classifier(model_dir, [bare], tmp_path / "o2", (), ClassifierFitConfig(steps=20), **QUIET)
     assert not (tmp_path / "o2").exists()
+
+
+def test_refit_keeps_a_shipped_cards_why_block_first(world, model_dir, tmp_path):
+    """paper_tables quotes a card's first paragraph: the re-fit's summary goes below a "Why this model ships"."""
+    seq, _ = world
+    src = tmp_path / "shipped"
+    shutil.copytree(model_dir, src)
+    card = (src / "MODEL_CARD.md").read_text()
+    title, _, rest = card.partition("\n")
+    (src / "MODEL_CARD.md").write_text(f"{title}\n\n**Why this model ships** — it measured best.\n\n| a | b |\n{rest}")
+    write_manifest(src, json.loads((src / "config.json").read_text()))
+    refit_classifier(src, [seq], tmp_path / "out", [seq], ClassifierFitConfig(steps=50, hidden=16), **QUIET)
+    paragraphs = (tmp_path / "out" / "MODEL_CARD.md").read_text().split("\n\n")
+    assert paragraphs[1].startswith("**Why this model ships**")
+    assert paragraphs[2].startswith("**Classifier re-fitted on frozen q**") and paragraphs[3].startswith("| a | b |")

@@ -255,9 +255,16 @@ def refit_classifier(model_dir: Path, train_dirs: Sequence[Path], out: Path, val
         if after is not None:  # the card's own classifier figure is the replaced head's: say so at the top
             title, _, rest = card.partition("\n")
             was = "" if before is None else f" (was {before['macro_recall']:.3f})"
-            card = (f"{title}\n\n**Classifier re-fitted on frozen q**: held-out macro recall "
-                    f"{after['macro_recall']:.3f}{was}; the figures below the settings are those of the original "
-                    f"training, the last section those of the re-fit.\n{rest}")
+            line = (f"**Classifier re-fitted on frozen q**: held-out macro recall {after['macro_recall']:.3f}{was}; "
+                    "the figures below the settings are those of the original training, the last section those of "
+                    "the re-fit.\n")
+            body = rest.lstrip("\n")
+            if body.startswith("**Why this model ships**"):  # a shipped card opens with why (paper_tables quotes it)
+                end = body.find("\n\n")
+                first, tail = (body, "") if end < 0 else (body[:end], body[end + 2:])
+                card = f"{title}\n\n{first}\n\n{line}\n{tail}"
+            else:
+                card = f"{title}\n\n{line}{rest}"
         card += _card_section(cfg, train_q.names, [] if val_q is None else
                               [n for n in (Path(d).name for d in val_dirs)], before, after, seconds, model_dir, rolls)
         (tmp / "MODEL_CARD.md").write_text(card)
