@@ -17,11 +17,8 @@ import numpy as np
 from scipy.spatial import cKDTree  # only to measure the map's point spacing
 
 from threedeg.lidar import LidarModel
-from threedeg.projection import RangeImageSpec, nearest_per_pixel, nearest_row
+from threedeg.projection import RangeImageSpec, degrees_in_place, nearest_per_pixel, nearest_row, row_grid
 
-# np.degrees on float32 is x * (180f / πf) (numpy's npy_rad2degf), but runs a slow scalar loop (117 µs vs
-# 10 µs per 100k values, measured): the same product, written out, gives the same bits.
-_RAD2DEG_F32 = np.float32(180.0) / np.float32(np.pi)
 # Slack of the float32 pre-test of the beam band, far above its rounding error (~1e-5°).
 _BAND_MARGIN_DEG = 1e-3
 
@@ -283,10 +280,9 @@ class MapPartitioner:
                                    lidar.range_min_m, min(lidar.range_max_m, config.radius_m),
                                    self.spec.row_elevations_deg)
         self.row_elevations = np.asarray(self.spec.row_elevations_deg, dtype=float)
-        steps = -np.diff(self.row_elevations)
         # Evenly spaced beams: the beam nearest a pitch is arithmetic (as in projection.nearest_row).
-        self._even_rows = (self.row_elevations[0], steps[0]) if len(steps) and np.allclose(
-            steps, steps[0], rtol=0, atol=1e-6) else None
+        _, step = row_grid(tuple(float(e) for e in self.row_elevations))
+        self._even_rows = None if step is None else (self.row_elevations[0], step)
         beams = lidar.beam_elevations_deg()
         # A beam samples at most half-way to its neighbour.
         self.half_spacing_deg = 0.5 * float(np.min(np.diff(beams))) if len(beams) > 1 else 0.5 * lidar.fov_deg
@@ -371,10 +367,12 @@ class MapPartitioner:
         spec = self.spec
         r = np.sqrt(x * x + y * y + z * z)
         with np.errstate(invalid="ignore", divide="ignore"):
-            pitch = np.arcsin(np.clip(z / r, -1.0, 1.0)) * _RAD2DEG_F32
+            pitch = np.arcsin(np.clip(z / r, -1.0, 1.0))
+            degrees_in_place(pitch)  # np.degrees' product, without its slow scalar loop
             inside = (r > spec.range_min_m) & (r < spec.range_max_m)
             inside &= (pitch >= spec.fov_down_deg) & (pitch <= spec.fov_up_deg)
-            spread = (0.5 * voxel / np.maximum(r, 1e-3)) * _RAD2DEG_F32
+            spread = 0.5 * voxel / np.maximum(r, 1e-3)
+            degrees_in_place(spread)
         tol = np.clip(spread, self.config.band_deg, self.half_spacing_deg)
         if self._even_rows is not None:
             # Evenly spaced beams: a float32 estimate of the distance to the nearest beam (off by ~1e-5°) keeps

@@ -107,7 +107,7 @@ def pixel_coordinates(points: np.ndarray, spec: RangeImageSpec, return_pitch: bo
         pitch_deg = np.divide(z, r)
         np.clip(pitch_deg, -1.0, 1.0, out=pitch_deg)
         np.arcsin(pitch_deg, out=pitch_deg)
-        _degrees(pitch_deg)
+        degrees_in_place(pitch_deg)
     # u = ⌊½ (1 − yaw/π) · W⌋ mod W. The floor lies in [0, W) for all but yaw = −π (and any atan2 an ulp
     # beyond ±π), so the integer modulo (a division per point) runs only when a column falls outside.
     t = np.divide(yaw, np.pi, out=yaw)
@@ -137,7 +137,7 @@ def pixel_coordinates(points: np.ndarray, spec: RangeImageSpec, return_pitch: bo
     return v, u, r, inside
 
 
-def _degrees(a: np.ndarray) -> None:
+def degrees_in_place(a: np.ndarray) -> None:
     """np.degrees in place, as the single multiply by 180/π (rounded in a's precision) that numpy's own loop
     does, but vectorised (numpy's degrees loop is scalar: 65 vs 3 µs for 27k float32; bit-identical,
     tests/test_projection_speed.py)."""
@@ -148,7 +148,7 @@ def _degrees(a: np.ndarray) -> None:
 
 
 @lru_cache(maxsize=64)
-def _row_grid(row_elevations_deg: tuple) -> tuple[np.ndarray, float | None]:
+def row_grid(row_elevations_deg: tuple) -> tuple[np.ndarray, float | None]:
     """The elevations as an array and, when evenly spaced, the step (the test is the same for every scan of a
     sensor, so it is done once per set of rows)."""
     elev = np.asarray(row_elevations_deg, dtype=float)
@@ -161,7 +161,7 @@ def _row_grid(row_elevations_deg: tuple) -> tuple[np.ndarray, float | None]:
 
 def nearest_row(pitch_deg: np.ndarray, row_elevations_deg) -> np.ndarray:
     """Index of the row (beam) whose elevation is nearest each pitch; rows are listed top to bottom."""
-    elev, step = _row_grid(tuple(float(e) for e in row_elevations_deg))
+    elev, step = row_grid(tuple(float(e) for e in row_elevations_deg))
     if len(elev) == 1:
         return np.zeros(len(pitch_deg), dtype=np.int64)
     if step is not None:
