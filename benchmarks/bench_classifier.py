@@ -34,32 +34,18 @@ from threedeg.train.classifier import (
     ClassifierFitConfig,
     classifier_probs,
     describe_sequences,
-    fit_classifier,
+    fit_head,
     scores_summary,
 )
 from threedeg.train.data import load_sequence_images
 from threedeg.train.recipe import CLASSIFIER_SKIP, CLASSIFIER_WORLDS, TRAIN_WORLDS, VAL_WORLDS
 
 
-def fit_head(train, cfg: ClassifierFitConfig):
-    """A classifier head fitted on `train` (LabelledQ) with `cfg` (its seed included)."""
-    import torch
-
-    from threedeg.model.config import NetConfig
-    from threedeg.model.networks import Classifier
-
-    fit_on = train if cfg.use_map_places else train.scans()
-    torch.manual_seed(cfg.seed)
-    head = Classifier(replace(NetConfig(variant="3deg"), q_dim=train.q.shape[1], cls_hidden=cfg.hidden))
-    fit_classifier(head, fit_on.q, fit_on.labels, cfg)
-    return head
-
-
 def fit_and_score(train, val, cfg: ClassifierFitConfig, seeds) -> dict:
     runs = []
     for seed in seeds:
         t0 = time.perf_counter()
-        head = fit_head(train, replace(cfg, seed=seed))
+        head, _ = fit_head(train, replace(cfg, seed=seed))
         seconds = time.perf_counter() - t0
         probs = classifier_probs(head, val.q)
         r = scores_summary(probs, val.labels)
@@ -203,7 +189,7 @@ def main(argv=None) -> int:
                 test = cv_on.select((cv_on.sequence == k) & cv_on.is_scan & (cv_on.labels >= 0))
                 if len(np.unique(test.labels)) < 2:
                     continue
-                head = fit_head(cv_on.select(cv_on.sequence != k), c)
+                head, _ = fit_head(cv_on.select(cv_on.sequence != k), c)
                 folds.append(scores_summary(classifier_probs(head, test.q), test.labels)["macro_recall"])
             results[f"cv {over}"] = {"macro_mean": float(np.mean(folds)), "folds": folds}
             print(f"  {json.dumps(over) if over else 'defaults':<52} CV macro recall {np.mean(folds):.3f} "

@@ -155,6 +155,20 @@ def fit_classifier(classifier, q: np.ndarray, labels: np.ndarray, cfg: Classifie
     return curve
 
 
+def fit_head(train: LabelledQ, cfg: ClassifierFitConfig = ClassifierFitConfig()):
+    """(a new head for ``train``'s q, its loss curve): initialised from cfg.seed, cls_hidden = cfg.hidden, fitted
+    on ``train`` (on its scans only without cfg.use_map_places)."""
+    import torch
+
+    from threedeg.model.config import NetConfig
+    from threedeg.model.networks import Classifier
+
+    fit_on = train if cfg.use_map_places else train.scans()
+    torch.manual_seed(cfg.seed)
+    head = Classifier(NetConfig(variant="3deg", q_dim=int(train.q.shape[1]), cls_hidden=int(cfg.hidden)))
+    return head, fit_classifier(head, fit_on.q, fit_on.labels, cfg)
+
+
 def classifier_probs(classifier, q: np.ndarray) -> np.ndarray:
     import torch
 
@@ -191,12 +205,10 @@ def refit_classifier(model_dir: Path, train_dirs: Sequence[Path], out: Path, val
     """Write `out`: the model of `model_dir` with its classifier trained again on frozen q of `train_dirs`
     (validated on `val_dirs`' scans). `out` may be `model_dir` itself; it is replaced atomically. Returns
     {"before": …, "after": …, "loss_curve": […], "seconds": …} (before/after: held-out scores or None)."""
-    import torch
     from safetensors.torch import load_file, save_file
 
     from threedeg.io.atomic import replace_dir
     from threedeg.model.export import export_classifier_onnx, write_manifest
-    from threedeg.model.networks import Classifier
     from threedeg.model.runtime import DescriptorModel
 
     model_dir, out = Path(model_dir), Path(out)
@@ -223,16 +235,13 @@ def refit_classifier(model_dir: Path, train_dirs: Sequence[Path], out: Path, val
         val_q = None
     log(f"q of {len(train_q.q)} training items, {0 if val_q is None else len(val_q.q)} held-out scans "
         f"({time.perf_counter() - t0:.0f} s)")
-    fit_on = train_q if cfg.use_map_places else train_q.scans()
     config = json.loads((model_dir / "config.json").read_text())
     from threedeg.model.config import NetConfig
 
     net = replace(NetConfig.from_dict(config["net"]), cls_hidden=int(cfg.hidden))
     before = scores_summary(val_q.probs, val_q.labels) if val_q is not None and val_q.probs is not None else None
-    torch.manual_seed(cfg.seed)
-    head = Classifier(net)
     t1 = time.perf_counter()
-    curve = fit_classifier(head, fit_on.q, fit_on.labels, cfg)
+    head, curve = fit_head(train_q, cfg)
     seconds = time.perf_counter() - t1
     after = scores_summary(classifier_probs(head, val_q.q), val_q.labels) if val_q is not None else None
     if after is not None:
