@@ -162,13 +162,14 @@ def main(argv=None):
         return 0
     from dataclasses import replace
 
+    train = [a.data / n for n, _, _ in TRAIN_WORLDS if (a.data / n / "meta.json").exists()]
+    val = [a.data / n for n, _, _ in VAL_WORLDS if (a.data / n / "meta.json").exists()]
     if a.cmd == "classifier":
         from threedeg.errors import InputError
         from threedeg.train.classifier import ClassifierFitConfig, refit_classifier
 
         over = {"steps": a.steps, "hidden": a.hidden, "seed": a.seed, "yaw_rolls": a.yaw_rolls}
         ccfg = replace(ClassifierFitConfig(), **{k: v for k, v in over.items() if v is not None})
-        val = [a.data / n for n, _, _ in VAL_WORLDS if (a.data / n / "meta.json").exists()]
         try:
             refit_classifier(a.model, classifier_train_dirs(a.data), a.out or a.model, val, ccfg, cache_dir=a.cache)
         except InputError as exc:
@@ -179,8 +180,6 @@ def main(argv=None):
     from threedeg.train.command import run_training
     from threedeg.train.loop import TrainConfig
 
-    train = [a.data / n for n, _, _ in TRAIN_WORLDS if (a.data / n / "meta.json").exists()]
-    val = [a.data / n for n, _, _ in VAL_WORLDS if (a.data / n / "meta.json").exists()]
     if a.cmd == "finetune":
         from threedeg.model.export import load_model_folder
         from threedeg.train.classifier import ClassifierFitConfig, refit_classifier
