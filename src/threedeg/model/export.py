@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import sys
 import tempfile
 import warnings
 from pathlib import Path
@@ -290,7 +291,7 @@ def main(argv=None) -> int:
     try:
         config = reexport_descriptor(a.src, a.out)
     except InputError as exc:
-        print(f"error: {exc}")
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"{a.out}: descriptor.onnx max |ONNX − PyTorch| {config['onnx_max_abs_diff']['descriptor.onnx']:.2e}")
     return 0

@@ -19,6 +19,7 @@ mine mesh (GM-KUM) that no training world comes from.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -173,7 +174,7 @@ def main(argv=None):
         try:
             refit_classifier(a.model, classifier_train_dirs(a.data), a.out or a.model, val, ccfg, cache_dir=a.cache)
         except InputError as exc:
-            print(f"error: {exc}")
+            print(f"error: {exc}", file=sys.stderr)
             return 2
         return 0
 
