@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from threedeg.model.config import CLASSES
 from threedeg.model.metrics import classifier_recall, confusion, recall_and_yaw, roll_queries
 from threedeg.model.runtime import DescriptorModel
 from threedeg.train.data import load_sequence_images
@@ -168,7 +169,7 @@ def main(argv=None) -> int:
         row("  yaw MAE without them (°)", lambda r, c=cond: r[c]["yaw_mae_unflipped_deg"], "{:.2f}")
         row("classifier macro recall", lambda r, c=cond: r[c]["classifier_recall"], "{:.3f}",
             PAPER["classifier_recall"])
-        for i, cls in enumerate(("straight", "junction", "turn")):
+        for i, cls in enumerate(CLASSES):
             row(f"  recall {cls}", lambda r, c=cond, i=i: r[c]["classifier_recall_per_class"][i], "{:.3f}")
         for d in val_dirs:
             row(f"  macro recall {d.name}", lambda r, c=cond, n=d.name: r[c]["classifier_per_world"][n], "{:.3f}")

@@ -10,8 +10,8 @@ much of the scan lands near the map, one grid lookup per point (refine.NearMapGr
 first, by pre-score less a penalty for descriptor distance, a few at most: a weak descriptor then costs a
 registration or two rather than the answer, and a scan no seed explains costs a bounded time. Each
 seed's height is corrected by the difference between the scan's and the place's height above the floor
-(a drone in a ground-made map). After a pose is accepted, one rival seed far from it is registered to
-catch a map that repeats itself (RelocalizerConfig.rival_*).
+(a drone in a ground-made map). After a pose is accepted, a few rival seeds far from it are registered
+(`rival_attempts`) to catch a map that repeats itself (RelocalizerConfig.rival_*).
 """
 
 from __future__ import annotations
