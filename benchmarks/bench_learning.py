@@ -6,7 +6,8 @@ DATA holds the sequence folders of threedeg.train.recipe (`python -m threedeg.tr
 MODELS holds one model folder per variant (MODELS/oreos, MODELS/3deg, MODELS/3deg-eq, trained with
 `python -m threedeg.train.recipe train DATA MODELS/<variant> --variant <variant>`; oreos is 3deg's stage 1).
 Every figure comes from the exported ONNX models through threedeg.model.runtime (what the engine runs):
-recall@1/5/25 (3 m), yaw MAE/STD before refinement (on the true nearest place; and on top-1 hits),
+recall@1/5/25 (3 m), yaw MAE/STD before refinement (on the true nearest place; and on top-1 hits; for 3deg-eq
+also with the neighbouring places' consensus, the yaw the engine uses — RelocalizerConfig.yaw_consensus_sigma_m),
 classifier macro recall, descriptor latency (one scan, 1 thread, the variants taking turns), model size and
 training time per epoch.
 Queries are scored twice: as recorded by the simulator, and turned by a random yaw (seeded).
@@ -24,8 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from threedeg.model.config import CLASSES
-from threedeg.model.metrics import classifier_recall, confusion, recall_and_yaw, roll_queries
+from threedeg.model.metrics import classifier_recall, confusion, consensus_yaw_errors, recall_and_yaw, roll_queries
 from threedeg.model.runtime import DescriptorModel
+from threedeg.relocalize import RelocalizerConfig
 from threedeg.train.data import load_sequence_images
 from threedeg.train.recipe import VAL_WORLDS
 
@@ -54,9 +56,11 @@ def latency_ms(models: dict[str, DescriptorModel], image: np.ndarray, rounds: in
     return {v: float(np.median(t)) for v, t in per_round.items()}
 
 
-def evaluate_variant(model: DescriptorModel, seqs, rolled: bool, seed: int = 1234) -> dict:
+def evaluate_variant(model: DescriptorModel, seqs, rolled: bool, seed: int = 1234,
+                     consensus_sigma_m: float = RelocalizerConfig.yaw_consensus_sigma_m) -> dict:
     rng = np.random.default_rng(seed)
     per, probs, labels = [], [], []
+    consensus = model.variant == "3deg-eq" and consensus_sigma_m > 0
     for s in seqs:
         q_imgs, q_poses = roll_queries(s.scan_images, s.scan_poses, rng) if rolled else (s.scan_images,
                                                                                            s.scan_poses)
@@ -64,6 +68,8 @@ def evaluate_variant(model: DescriptorModel, seqs, rolled: bool, seed: int = 123
         queries = model.describe(q_imgs)
         per.append(recall_and_yaw(places.q, places.w, s.map_poses, queries.q, queries.w, q_poses,
                                   lambda wq, wc: model.yaw(wq, wc).yaw_rad))
+        if consensus:  # the yaw the engine uses: with the neighbouring places' correlations
+            per[-1].update(consensus_yaw_errors(places.w, s.map_poses, queries.w, q_poses, consensus_sigma_m))
         if queries.class_probs is not None:
             probs.append(queries.class_probs)
             labels.append(s.scan_labels)
@@ -75,6 +81,8 @@ def evaluate_variant(model: DescriptorModel, seqs, rolled: bool, seed: int = 123
            "yaw_mae_deg": avg("yaw_mae_deg"), "yaw_std_deg": avg("yaw_std_deg"),
            "top1_yaw_mae_deg": avg("top1_yaw_mae_deg"),
            "yaw_flip_share": avg("yaw_flip_share"), "yaw_mae_unflipped_deg": avg("yaw_mae_unflipped_deg"),
+           **({k: avg(k) for k in ("consensus_yaw_mae_deg", "consensus_yaw_std_deg", "consensus_yaw_flip_share",
+                                   "consensus_yaw_mae_unflipped_deg")} if consensus else {}),
            "per_world": {s.name: r for s, r in zip(seqs, per)}}
     out.update(classifier_recall(np.concatenate(probs) if probs else None,
                                  np.concatenate(labels) if labels else np.zeros(0, int)))
@@ -119,6 +127,8 @@ def main(argv=None) -> int:
     ap.add_argument("--refine", action="store_true")
     ap.add_argument("--refine-queries", type=int, default=30, help="queries per world for --refine")
     ap.add_argument("--worlds", nargs="*", default=None, help="only these held-out worlds (folder names)")
+    ap.add_argument("--consensus-sigma", type=float, default=RelocalizerConfig.yaw_consensus_sigma_m,
+                    help="σ (m) of the neighbour-consensus yaw of 3deg-eq (0: off); default the engine's")
     a = ap.parse_args(argv)
     val_dirs = [a.data / n for n, _, _ in VAL_WORLDS if (a.data / n / "meta.json").exists()
                 and (a.worlds is None or n in a.worlds)]
@@ -133,7 +143,8 @@ def main(argv=None) -> int:
         hist = m.config.get("training", {}).get("history", [])
         if latency_image is None:
             latency_image = seqs[0].scan_images[0]
-        r = {"recorded": evaluate_variant(m, seqs, rolled=False), "random_yaw": evaluate_variant(m, seqs, True),
+        r = {"recorded": evaluate_variant(m, seqs, False, consensus_sigma_m=a.consensus_sigma),
+             "random_yaw": evaluate_variant(m, seqs, True, consensus_sigma_m=a.consensus_sigma),
              "size_mb": sum(p.stat().st_size for p in m.folder.iterdir() if p.is_file()) / 1e6,
              "epoch_seconds": float(np.mean([h["seconds"] for h in hist])) if hist else None,
              "epochs": len(hist)}
@@ -167,6 +178,11 @@ def main(argv=None) -> int:
         row("yaw MAE on top-1 hits (°)", lambda r, c=cond: r[c]["top1_yaw_mae_deg"], "{:.2f}")
         row("  share of yaw errors > 90° (flips)", lambda r, c=cond: r[c]["yaw_flip_share"], "{:.3f}")
         row("  yaw MAE without them (°)", lambda r, c=cond: r[c]["yaw_mae_unflipped_deg"], "{:.2f}")
+        row("yaw MAE, neighbour consensus (°)", lambda r, c=cond: r[c]["consensus_yaw_mae_deg"], "{:.2f}",
+            f"σ {a.consensus_sigma:g} m, as the engine")
+        row("yaw STD, neighbour consensus (°)", lambda r, c=cond: r[c]["consensus_yaw_std_deg"], "{:.2f}")
+        row("  flips (consensus)", lambda r, c=cond: r[c]["consensus_yaw_flip_share"], "{:.3f}")
+        row("  MAE without them (consensus, °)", lambda r, c=cond: r[c]["consensus_yaw_mae_unflipped_deg"], "{:.2f}")
         row("classifier macro recall", lambda r, c=cond: r[c]["classifier_recall"], "{:.3f}",
             PAPER["classifier_recall"])
         for i, cls in enumerate(CLASSES):

@@ -24,7 +24,15 @@ from threedeg.model.losses import (  # noqa: E402
 )
 from threedeg.model.networks import ThreeDEG, correlation_logits  # noqa: E402
 from threedeg.model.runtime import DescriptorModel  # noqa: E402
-from threedeg.model.yaw import circular_correlation, yaw_from_correlation, yaw_from_features  # noqa: E402
+from threedeg.model.yaw import (  # noqa: E402
+    circular_correlation,
+    consensus_correlation,
+    place_neighbours,
+    spectra,
+    to_map_frame,
+    yaw_from_correlation,
+    yaw_from_features,
+)
 from threedeg.partition import MapPartitioner  # noqa: E402
 from threedeg.projection import EMPTY, project  # noqa: E402
 
@@ -163,6 +171,48 @@ def test_correlation_torch_matches_numpy_and_second_peak_for_symmetric_signal():
     c = np.exp(-0.5 * ((k - 10.3) / 2.0) ** 2)[None]
     assert np.degrees(-yaw_from_correlation(c).yaw_rad[0]) * 64 / 360 == pytest.approx(10.3, abs=0.1)
 
+
+
+def test_consensus_turns_neighbours_into_the_place_frame_and_breaks_a_half_turn_tie():
+    """Places along a drift with other headings: the features each sees are the world's, rolled by its heading
+    (a cloud turned by +α is a roll by −α·W/2π, so a sensor turned by ψ sees the world rolled by +ψ·W/2π).
+    The middle place's own features are 180°-symmetric (a tie); its neighbours see the asymmetry."""
+    from threedeg.geometry import yaw_pose
+
+    cols, rng = 72, np.random.default_rng(3)
+    world = rng.normal(size=(6, cols))
+    symmetric = np.tile(world[:, : cols // 2], (1, 2))
+    headings_deg = np.array([0.0, 30.0, 90.0, -45.0, 10.0])  # whole columns (5° each)
+    xs = np.array([0.0, 1.0, 2.0, 3.0, 40.0])  # the last one too far to count
+    poses = np.stack([yaw_pose(np.radians(h)) for h in headings_deg])
+    poses[:, 0, 3] = xs
+
+    def seen(feat, heading_deg):
+        w = np.roll(feat, round(heading_deg / 5.0), axis=1)
+        return (w / np.linalg.norm(w)).astype(np.float32)
+
+    places = np.stack([seen(symmetric if i == 1 else world, h) for i, h in enumerate(headings_deg)])
+    query_heading = 125.0
+    fq = spectra(seen(world, query_heading))
+    truth = np.radians(query_heading - headings_deg)  # δθ_p = yaw(T_p⁻¹ T_q)
+    nb = place_neighbours(poses, sigma_m=1.0)
+    assert list(nb.of(4)) == [4]  # 40 m away: alone
+    assert set(nb.of(1)) == {0, 1, 2, 3}
+    col = np.radians(5.0)
+    for p in (0, 2, 3):
+        est = yaw_from_correlation(consensus_correlation(fq, to_map_frame(spectra(places), nb.heading), nb,
+                                                         np.array([p]), cols))
+        assert abs((est.yaw_rad[0] - truth[p] + np.pi) % (2 * np.pi) - np.pi) <= col / 2
+    own = yaw_from_features(seen(world, query_heading), places[1][None])
+    assert own.second_score[0] == pytest.approx(own.score[0], rel=1e-4)  # the tie, alone
+    # as a function of indices (a database too big to keep its spectra) and for several places at once
+    def on_demand(ix):
+        return to_map_frame(spectra(places[ix]), nb.heading[ix])
+
+    est = yaw_from_correlation(consensus_correlation(fq, on_demand, nb, np.array([1, 4]), cols))
+    err = (est.yaw_rad - truth[[1, 4]] + np.pi) % (2 * np.pi) - np.pi
+    assert np.all(np.abs(err) <= col / 2), np.degrees(err)
+    assert est.score[0] < 1.0 and est.score[1] == pytest.approx(1.0, abs=1e-4)
 
 @pytest.mark.parametrize("variant", ["oreos", "3deg", "3deg-eq"])
 def test_onnx_agrees_with_pytorch(tmp_path, variant):

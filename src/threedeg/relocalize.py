@@ -1,7 +1,8 @@
 """Re-localization: scan → descriptor → top-k places → yaw → T0 → registration → verified pose (DESIGN.md §1).
 
-For each retrieved place i (nearest in q first) the yaw head gives δθ with T_place_query ≈ R_z(δθ), so the
-seed is T0 = T_map_place_i @ R_z(δθ). Registration (threedeg.refine) moves the scan from T0 onto the map;
+For each retrieved place i (nearest in q first) the yaw head gives δθ with T_place_query ≈ R_z(δθ) (3deg-eq:
+the correlation peak, with the place's trajectory neighbours' correlations summed in — yaw_consensus_sigma_m),
+so the seed is T0 = T_map_place_i @ R_z(δθ). Registration (threedeg.refine) moves the scan from T0 onto the map;
 the verification (inlier fraction and point-to-plane residual) accepts or rejects it, and a rejected
 candidate passes the turn to the next one. A corridor looks alike from both ends, so every candidate also
 brings the yaw + 180° hypothesis (and the model's second yaw peak, when it gives one). The seeds of the
@@ -26,7 +27,14 @@ import numpy as np
 from threedeg.database import PlaceDatabase, floor_height
 from threedeg.errors import InputError
 from threedeg.geometry import pose_to_tum, wrap_angle, yaw_of, yaw_poses
-from threedeg.model.yaw import correlation_from_spectra, spectra, yaw_from_correlation
+from threedeg.model.yaw import (
+    consensus_correlation,
+    correlation_from_spectra,
+    place_neighbours,
+    spectra,
+    to_map_frame,
+    yaw_from_correlation,
+)
 from threedeg.refine import (
     PaperRefineConfig,
     RefineConfig,
@@ -119,6 +127,10 @@ class RelocalizerConfig:
     # corridor of bench_aliasing.py were 0.03 and 0.24 farther; non-aliases 0.11 (median) and 0.56 (p90).
     rival_descriptor_margin: float = 0.3
     spectra_cache_mb: float = 64.0  # keep the places' yaw-feature spectra up to this size (3deg-eq)
+    # 3deg-eq: each place's correlation is the Gaussian-weighted mean of its trajectory neighbours' (σ in
+    # metres; 0: the place's own), threedeg.model.yaw.consensus_correlation — yaw MAE before refinement 3.41°
+    # → 2.54° on the held-out worlds of benchmarks/bench_learning.py, σ chosen on the training worlds.
+    yaw_consensus_sigma_m: float = 2.0
     threads: int = 1  # registration threads
     # "engine": the prepared map, coarse-to-fine GICP (threedeg.refine.refine); "paper": the authors'
     # later settings, target rebuilt per query (threedeg.refine.refine_paper), for comparison only.
@@ -242,6 +254,11 @@ class Relocalizer:
             cols = db.w.shape[-1]
             if db.w.shape[0] * db.w.shape[1] * (cols // 2 + 1) * 8 <= config.spectra_cache_mb * 2 ** 20:
                 self._w_spectra = spectra(db.w)
+        self._neighbours = self._map_spectra = None
+        if getattr(db.model, "variant", None) == "3deg-eq" and db.w.ndim == 3 and config.yaw_consensus_sigma_m > 0:
+            self._neighbours = nb = place_neighbours(db.poses, config.yaw_consensus_sigma_m)
+            self._map_spectra = ((lambda ix: to_map_frame(spectra(db.w[ix]), nb.heading[ix]))
+                                 if self._w_spectra is None else to_map_frame(self._w_spectra, nb.heading))
         self.class_names = tuple(getattr(db.model, "classes", ("straight", "junction", "turn")))
 
     # ------------------------------------------------------------------------------------ stages
@@ -329,7 +346,10 @@ class Relocalizer:
         return np.clip(dz, -self.config.max_height_offset_m, self.config.max_height_offset_m)
 
     def _yaws(self, obs: Observation, idx: np.ndarray):
-        if self._w_spectra is not None:
+        if self._neighbours is not None:
+            est = yaw_from_correlation(consensus_correlation(spectra(obs.w), self._map_spectra, self._neighbours,
+                                                             np.asarray(idx), self.db.w.shape[-1]))
+        elif self._w_spectra is not None:
             est = yaw_from_correlation(correlation_from_spectra(spectra(obs.w), self._w_spectra[idx],
                                                                 self.db.w.shape[-1]))
         else:

@@ -38,16 +38,46 @@ def recall_and_yaw(place_q: np.ndarray, place_w: np.ndarray, place_poses: np.nda
             truth = yaw_of(invert(place_poses[place]) @ query_poses[i])
             est = float(yaw_fn(query_w[i], place_w[place][None])[0])
             store.append(abs(float(wrap_angle(est - truth))))
-    for name, errs in (("", err_true), ("top1_", err_top1)):
-        e = np.degrees(np.array(errs)) if errs else np.array([np.nan])
-        out[f"{name}yaw_mae_deg"] = float(np.mean(e))
-        out[f"{name}yaw_std_deg"] = float(np.std(e))
-        out[f"{name}yaw_median_deg"] = float(np.median(e))
-    # Where the mean comes from: a half turn (a symmetric drift seen from its other end) costs ~180°.
-    e = np.degrees(np.array(err_true)) if err_true else np.array([np.nan])
-    out["yaw_flip_share"] = float(np.mean(e > 90.0)) if err_true else float("nan")
-    out["yaw_mae_unflipped_deg"] = float(np.mean(e[e <= 90.0])) if np.any(e <= 90.0) else float("nan")
+    out.update(yaw_error_stats(err_true))
+    out.update(yaw_error_stats(err_top1, "top1_", flips=False))
     return out
+
+
+def yaw_error_stats(errors_rad, prefix: str = "", flips: bool = True) -> dict:
+    """MAE, STD and median in degrees of absolute yaw errors; with `flips`, the share of half turns (> 90°)
+    and the MAE without them — where the mean comes from: a symmetric drift seen from its other end costs ~180°."""
+    e = np.degrees(np.asarray(errors_rad, dtype=float)) if len(errors_rad) else np.array([np.nan])
+    out = {f"{prefix}yaw_mae_deg": float(np.mean(e)), f"{prefix}yaw_std_deg": float(np.std(e)),
+           f"{prefix}yaw_median_deg": float(np.median(e))}
+    if flips:
+        out[f"{prefix}yaw_flip_share"] = float(np.mean(e > 90.0)) if len(errors_rad) else float("nan")
+        out[f"{prefix}yaw_mae_unflipped_deg"] = float(np.mean(e[e <= 90.0])) if np.any(e <= 90.0) else float("nan")
+    return out
+
+
+def consensus_yaw_errors(place_w: np.ndarray, place_poses: np.ndarray, query_w: np.ndarray,
+                         query_poses: np.ndarray, sigma_m: float, radius_m: float = 3.0) -> dict:
+    """yaw_error_stats (prefix ``consensus_``) of the correlation yaw on the true nearest place with its
+    neighbours' consensus (threedeg.model.yaw.consensus_correlation, as the engine computes it); 3deg-eq."""
+    from threedeg.model.yaw import (
+        consensus_correlation,
+        place_neighbours,
+        spectra,
+        to_map_frame,
+        yaw_from_correlation,
+    )
+
+    d_true, nearest = cKDTree(place_poses[:, :3, 3]).query(query_poses[:, :3, 3])
+    neighbours = place_neighbours(place_poses, sigma_m)
+    f_map = to_map_frame(spectra(place_w), neighbours.heading)
+    errs = []
+    for i in np.nonzero(d_true <= radius_m)[0]:
+        p = int(nearest[i])
+        est = yaw_from_correlation(consensus_correlation(spectra(query_w[i]), f_map, neighbours, np.array([p]),
+                                                         place_w.shape[-1]))
+        truth = yaw_of(invert(place_poses[p]) @ query_poses[i])
+        errs.append(abs(float(wrap_angle(est.yaw_rad[0] - truth))))
+    return yaw_error_stats(errs, "consensus_")
 
 
 def classifier_recall(probs: np.ndarray | None, labels: np.ndarray, n_classes: int = 3) -> dict:

@@ -89,3 +89,79 @@ def yaw_from_head(cos_sin: np.ndarray) -> np.ndarray:
     """Decode the yaw head's (cos, sin) output: δθ = atan2(sin, cos)."""
     cs = np.asarray(cos_sin, dtype=np.float64).reshape(-1, 2)
     return np.arctan2(cs[:, 1], cs[:, 0])
+
+
+# -- consensus over neighbouring places ---------------------------------------------------------------------
+# One place's correlation answers from one 40 m submap; a half turn in a drift that looks alike from both ends
+# within it is a near tie. The trajectory's neighbouring places (known poses, other crops) see the same
+# query from a little further along: their correlations, turned into the place's frame by the known relative
+# yaw and summed with a Gaussian weight in distance, break some of those ties and average the sub-column
+# noise. Measured with benchmarks/bench_learning.py (3deg-eq, 4 held-out worlds, 1330 queries): σ 2 m took
+# the yaw MAE on the true place from 3.41° to 2.54° (half turns 16 → 10); σ was chosen on the training worlds
+# (unflipped MAE 1.23° alone, 1.15° at σ 1–2 m, 1.24° at 4 m).
+
+
+@dataclass(frozen=True)
+class PlaceNeighbours:
+    """Each place's neighbours (itself included) as a sparse (N, N) matrix of weights exp(−d²/2σ²), and
+    every place's heading yaw(T_p) in the map: neighbour j's correlation turns into p's frame by ψ_j − ψ_p
+    (the yaw of T_p⁻¹ T_j for level poses; within a few hundredths of a degree on a 10° slope)."""
+
+    weights: object  # scipy.sparse.csr_matrix (N, N), float64
+    heading: np.ndarray  # (N,) float64, radians
+
+    def of(self, place: int) -> np.ndarray:
+        """Indices of the neighbours of one place."""
+        w = self.weights
+        return w.indices[w.indptr[place]:w.indptr[place + 1]]
+
+
+def place_neighbours(poses: np.ndarray, sigma_m: float, max_dz_m: float = 3.0) -> PlaceNeighbours:
+    """Neighbours within 3σ horizontally and max_dz_m vertically (another level of a mine is not one)."""
+    from scipy.sparse import csr_matrix, identity
+    from scipy.spatial import cKDTree
+
+    poses = np.asarray(poses, dtype=np.float64)
+    n = len(poses)
+    xyz = poses[:, :3, 3]
+    heading = np.arctan2(poses[:, 1, 0], poses[:, 0, 0])
+    if sigma_m <= 0 or n == 0:
+        return PlaceNeighbours(csr_matrix(identity(n, format="csr")), heading)
+    pairs = cKDTree(xyz[:, :2]).query_pairs(3.0 * sigma_m, output_type="ndarray")
+    pairs = pairs[np.abs(xyz[pairs[:, 0], 2] - xyz[pairs[:, 1], 2]) <= max_dz_m]
+    d = np.linalg.norm(xyz[pairs[:, 0]] - xyz[pairs[:, 1]], axis=1)
+    w = np.exp(-0.5 * (d / sigma_m) ** 2)
+    rows = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(n)])
+    cols = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(n)])
+    return PlaceNeighbours(csr_matrix((np.concatenate([w, w, np.ones(n)]), (rows, cols)), shape=(n, n)), heading)
+
+
+def to_map_frame(f_places: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """Place spectra (K, C, F) turned from each place's frame into the map's: × e^{+i f ψ} (complex64). Done
+    once per database (or per place on demand), so that a query's consensus needs no per-neighbour phase."""
+    freqs = np.arange(np.shape(f_places)[-1], dtype=np.float64)
+    ramp = np.exp(1j * np.asarray(heading, np.float64)[:, None] * freqs[None, :]).astype(np.complex64)
+    return (np.asarray(f_places) * ramp[:, None, :]).astype(np.complex64, copy=False)
+
+
+def consensus_correlation(f_query: np.ndarray, map_spectra, neighbours: PlaceNeighbours,
+                          places: np.ndarray, cols: int) -> np.ndarray:
+    """(K, W) correlation of the query against each of `places`, each the weighted mean of its neighbours'
+    correlations turned into its frame. f_query (C, F) is the query's spectrum (``spectra``); map_spectra
+    the places' spectra in the map frame (``to_map_frame``), (N, C, F), or a function of place indices giving
+    theirs (a database too big to keep them).
+
+    Place j's correlation peaks at the shift of δθ_j; in p's frame δθ_p = δθ_j + ψ_j − ψ_p, i.e. the shift
+    k_p = k_j − s with s = (ψ_j − ψ_p)·W/2π, so c_p[k] = c_j[k + s]: a phase ramp e^{+2πi f s/W} on the
+    cross-spectrum (exact for a fractional s, band-limited). Split as e^{+i f ψ_j} (each place into the map's
+    frame, once, ``to_map_frame``) and e^{−i f ψ_p} (back into each place's), the sum is one sparse product."""
+    places = np.asarray(places, dtype=np.int64).reshape(-1)
+    sub = neighbours.weights[places]  # (K, N)
+    unique = np.unique(sub.indices)
+    f_map = map_spectra(unique) if callable(map_spectra) else np.asarray(map_spectra)[unique]
+    cross = (f_map * np.conj(f_query)[None]).sum(axis=1)  # (U, F), once per place
+    total = sub[:, unique] @ cross  # (K, F)
+    freqs = np.arange(cross.shape[-1], dtype=np.float64)
+    total *= np.exp(-1j * neighbours.heading[places][:, None] * freqs[None, :])  # into each place's frame
+    norm = np.asarray(sub.sum(axis=1)).reshape(-1)
+    return np.fft.irfft(total, n=cols, axis=-1) / norm[:, None]

@@ -4,6 +4,7 @@
     python -m threedeg.train.recipe train DATA_DIR OUT --variant 3deg-eq   # then re-fits its classifier
     python -m threedeg.train.recipe classifier DATA_DIR MODEL_DIR --out OUT   # re-fit the classifier alone
     python -m threedeg.train.recipe finetune DATA_DIR MODEL_DIR OUT   # stage 2 again from a model, then re-fit
+        # (--epochs N first continues stage 1 from the model: hard negatives, lr --lr, new triplets by --seed)
 
 The shipped model is `train --variant 3deg-eq --epochs 8 --epochs-stage2 3 --triplets 4096` (21 min of epochs on
 2 cores), then `finetune` of that (5 stage-2 epochs at lr 1e-4), whose last step re-fits the classifier; its card
@@ -147,6 +148,12 @@ def main(argv=None):
     f.add_argument("data", type=Path)
     f.add_argument("model", type=Path)
     f.add_argument("out", type=Path)
+    f.add_argument("--epochs", type=int, default=0,
+                   help="stage-1 epochs first (continued training: hard negatives throughout, lr --lr)")
+    f.add_argument("--lr", type=float, default=3e-4, help="stage-1 learning rate of --epochs")
+    f.add_argument("--triplets", type=int, default=None, help="triplets per epoch (default TrainConfig's)")
+    f.add_argument("--seed", type=int, default=0,
+                   help="sampling seed; give another than the model's own so that its triplets are new")
     f.add_argument("--epochs-stage2", type=int, default=5)
     f.add_argument("--lr-stage2", type=float, default=1e-4)
     f.add_argument("--threads", type=int, default=None)
@@ -186,10 +193,17 @@ def main(argv=None):
         from threedeg.train.classifier import ClassifierFitConfig, refit_classifier
 
         variant = load_model_folder(a.model)[1].variant
-        cfg = replace(TrainConfig(), epochs=0, epochs_stage2=a.epochs_stage2, lr_stage2=a.lr_stage2, hard_after=0.0,
-                      **({"threads": a.threads} if a.threads else {}))
+        if a.epochs < 0 or a.epochs_stage2 < 0 or a.epochs + a.epochs_stage2 == 0:
+            print("error: finetune: --epochs and --epochs-stage2 must be ≥ 0, not both 0", file=sys.stderr)
+            return 2
+        cfg = replace(TrainConfig(), epochs=a.epochs, lr=a.lr, epochs_stage2=a.epochs_stage2, lr_stage2=a.lr_stage2,
+                      hard_after=0.0, **({"threads": a.threads} if a.threads else {}),
+                      **({"triplets_per_epoch": a.triplets} if a.triplets else {}))
+        steps = ([f"{a.epochs} stage-1 epochs at lr {a.lr:g}"] if a.epochs else []) + \
+            ([f"{a.epochs_stage2} stage-2 epochs at lr {a.lr_stage2:g}"] if a.epochs_stage2 else [])
         run_training(train, a.out, variant, init=a.model, val=val, config=cfg, progress=False, cache_dir=a.cache,
-                     note=f"Stage 2 fine-tuned from {a.model} (lr {a.lr_stage2:g}, {a.epochs_stage2} epochs).")
+                     seed=a.seed, note=f"Fine-tuned from {a.model}: {' then '.join(steps)} "
+                                       f"({cfg.triplets_per_epoch} triplets each, sampling seed {a.seed}).")
         refit_classifier(a.out, classifier_train_dirs(a.data), a.out, val, ClassifierFitConfig(), cache_dir=a.cache)
         return 0
 
