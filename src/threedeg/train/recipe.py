@@ -50,6 +50,22 @@ CLASSIFIER_WORLDS: list[tuple[str, str, int, float | None, str | None]] = [
     ("cave-a-0", str(SHARED / "tiles/subt-cave/type_a"), 0, 0.191, "y"),
     ("cave-b-0", str(SHARED / "tiles/subt-cave/type_b"), 0, 0.311, "y"),
     ("cave-a-1", str(SHARED / "tiles/subt-cave/type_a"), 1, 0.191, "y"),
+    # More layouts of the same sources (new seeds), for the classifier only: scored on the same ten leave-one-world-
+    # out folds (the worlds above and TRAIN_WORLDS, each left out in turn, held-out worlds untouched), the shipped
+    # model's re-fit went from CV macro recall 0.820 to 0.843 with the first seven and 0.846 with all thirteen.
+    ("cave-a-2", str(SHARED / "tiles/subt-cave/type_a"), 2, 0.191, "y"),
+    ("cave-a-3", str(SHARED / "tiles/subt-cave/type_a"), 3, 0.191, "y"),
+    ("cave-b-1", str(SHARED / "tiles/subt-cave/type_b"), 1, 0.311, "y"),
+    ("cave-b-2", str(SHARED / "tiles/subt-cave/type_b"), 2, 0.311, "y"),
+    ("tunnel-1", "tunnel", 1, None, None),
+    ("tunnel-2", "tunnel", 2, None, None),
+    ("mine-1", "mine", 1, None, None),
+    ("mine-2", "mine", 2, None, None),
+    ("mine-3", "mine", 3, None, None),
+    ("corridor-1", "corridor", 1, None, None),
+    ("tiny-tunnel-2", "tiny-tunnel", 2, None, None),
+    ("t-junction-2", "t-junction", 2, None, None),
+    ("t-junction-3", "t-junction", 3, None, None),
 ]
 # Left out of the classifier's data, measured (added to the above, same benchmark): pittsburgh-0 (room and pillar,
 # 4-way junctions on a grid) lowered held-out macro recall 0.882 → 0.866, jinchuan (a scanned point map) → 0.859.
