@@ -7,7 +7,7 @@ MODELS holds one model folder per variant (MODELS/oreos, MODELS/3deg, MODELS/3de
 `python -m threedeg.train.recipe train DATA MODELS/<variant> --variant <variant>`; oreos is 3deg's stage 1).
 Every figure comes from the exported ONNX models through threedeg.model.runtime (what the engine runs):
 recall@1/5/25 (3 m), yaw MAE/STD before refinement (on the true nearest place; and on top-1 hits; for 3deg-eq
-also with the neighbouring places' consensus, the yaw the engine uses — RelocalizerConfig.yaw_consensus_sigma_m),
+also with the neighbouring places' consensus — the engine's RelocalizerConfig.yaw_consensus_sigma_m),
 classifier macro recall, descriptor latency (one scan, 1 thread, the variants taking turns), model size and
 training time per epoch.
 Queries are scored twice: as recorded by the simulator, and turned by a random yaw (seeded).
@@ -27,7 +27,6 @@ import numpy as np
 from threedeg.model.config import CLASSES
 from threedeg.model.metrics import classifier_recall, confusion, consensus_yaw_errors, recall_and_yaw, roll_queries
 from threedeg.model.runtime import DescriptorModel
-from threedeg.relocalize import RelocalizerConfig
 from threedeg.train.data import load_sequence_images
 from threedeg.train.recipe import VAL_WORLDS
 
@@ -57,7 +56,7 @@ def latency_ms(models: dict[str, DescriptorModel], image: np.ndarray, rounds: in
 
 
 def evaluate_variant(model: DescriptorModel, seqs, rolled: bool, seed: int = 1234,
-                     consensus_sigma_m: float = RelocalizerConfig.yaw_consensus_sigma_m) -> dict:
+                     consensus_sigma_m: float = 2.0) -> dict:
     rng = np.random.default_rng(seed)
     per, probs, labels = [], [], []
     consensus = model.variant == "3deg-eq" and consensus_sigma_m > 0
@@ -68,7 +67,7 @@ def evaluate_variant(model: DescriptorModel, seqs, rolled: bool, seed: int = 123
         queries = model.describe(q_imgs)
         per.append(recall_and_yaw(places.q, places.w, s.map_poses, queries.q, queries.w, q_poses,
                                   lambda wq, wc: model.yaw(wq, wc).yaw_rad))
-        if consensus:  # the yaw the engine uses: with the neighbouring places' correlations
+        if consensus:  # with the neighbouring places' correlations (the engine's option)
             per[-1].update(consensus_yaw_errors(places.w, s.map_poses, queries.w, q_poses, consensus_sigma_m))
         if queries.class_probs is not None:
             probs.append(queries.class_probs)
@@ -127,8 +126,9 @@ def main(argv=None) -> int:
     ap.add_argument("--refine", action="store_true")
     ap.add_argument("--refine-queries", type=int, default=30, help="queries per world for --refine")
     ap.add_argument("--worlds", nargs="*", default=None, help="only these held-out worlds (folder names)")
-    ap.add_argument("--consensus-sigma", type=float, default=RelocalizerConfig.yaw_consensus_sigma_m,
-                    help="σ (m) of the neighbour-consensus yaw of 3deg-eq (0: off); default the engine's")
+    ap.add_argument("--consensus-sigma", type=float, default=2.0,
+                    help="σ (m) of the neighbour-consensus yaw of 3deg-eq (0: off; the engine's "
+                         "RelocalizerConfig.yaw_consensus_sigma_m, off there by default)")
     a = ap.parse_args(argv)
     val_dirs = [a.data / n for n, _, _ in VAL_WORLDS if (a.data / n / "meta.json").exists()
                 and (a.worlds is None or n in a.worlds)]
@@ -179,7 +179,7 @@ def main(argv=None) -> int:
         row("  share of yaw errors > 90° (flips)", lambda r, c=cond: r[c]["yaw_flip_share"], "{:.3f}")
         row("  yaw MAE without them (°)", lambda r, c=cond: r[c]["yaw_mae_unflipped_deg"], "{:.2f}")
         row("yaw MAE, neighbour consensus (°)", lambda r, c=cond: r[c]["consensus_yaw_mae_deg"], "{:.2f}",
-            f"σ {a.consensus_sigma:g} m, as the engine")
+            f"σ {a.consensus_sigma:g} m")
         row("yaw STD, neighbour consensus (°)", lambda r, c=cond: r[c]["consensus_yaw_std_deg"], "{:.2f}")
         row("  flips (consensus)", lambda r, c=cond: r[c]["consensus_yaw_flip_share"], "{:.3f}")
         row("  MAE without them (consensus, °)", lambda r, c=cond: r[c]["consensus_yaw_mae_unflipped_deg"], "{:.2f}")

@@ -110,6 +110,32 @@ def test_turned_and_moved_scan_is_located(sim_world):
         assert len(res.candidates) == 10 and res.timing_ms["total"] > 0
 
 
+
+def test_neighbour_consensus_yaw_locates_and_seeds_within_a_few_degrees(sim_world):
+    """With the consensus yaw on (RelocalizerConfig.yaw_consensus_sigma_m), the candidates' yaw before refinement
+    at the true place is within 5° of the truth and the scan is located as without it."""
+    from threedeg.geometry import invert, wrap_angle, yaw_of
+    from threedeg.relocalize import Relocalizer, RelocalizerConfig
+
+    _, _, db, caster = sim_world
+    reloc = Relocalizer(db, RelocalizerConfig(yaw_consensus_sigma_m=2.0))
+    assert reloc._neighbours is not None
+    rng = np.random.default_rng(8)
+    checked = 0
+    for i in rng.choice(np.arange(2, len(db) - 2), size=4, replace=False):
+        truth = db.poses[i] @ yaw_pose(rng.uniform(-np.pi, np.pi))
+        scan = caster.scan(truth, rng).xyz
+        res = reloc.locate(scan, top_k=10)
+        assert res.success, f"place {i}: not localized"
+        dt, dr = relative_pose_error(res.pose, truth)
+        assert dt < 0.2 and dr < 2.0, f"place {i}: {dt:.3f} m, {dr:.2f}°"
+        at_truth = [c for c in res.candidates if c.place == int(db.place_ids[i])]
+        if at_truth:
+            err = abs(float(wrap_angle(at_truth[0].yaw_rad - yaw_of(invert(db.poses[i]) @ truth))))
+            assert np.degrees(err) < 5.0, f"place {i}: yaw before refinement {np.degrees(err):.1f}° off"
+            checked += 1
+    assert checked >= 2
+
 def test_scan_from_outside_the_map_is_not_localized(sim_world, tmp_path, capsys):
     from threedeg.io import write_points
     from threedeg.relocalize import cmd_locate

@@ -1,7 +1,8 @@
 """Re-localization: scan → descriptor → top-k places → yaw → T0 → registration → verified pose (DESIGN.md §1).
 
 For each retrieved place i (nearest in q first) the yaw head gives δθ with T_place_query ≈ R_z(δθ) (3deg-eq:
-the correlation peak, with the place's trajectory neighbours' correlations summed in — yaw_consensus_sigma_m),
+the correlation peak; optionally with the place's trajectory neighbours' correlations summed in —
+yaw_consensus_sigma_m),
 so the seed is T0 = T_map_place_i @ R_z(δθ). Registration (threedeg.refine) moves the scan from T0 onto the map;
 the verification (inlier fraction and point-to-plane residual) accepts or rejects it, and a rejected
 candidate passes the turn to the next one. A corridor looks alike from both ends, so every candidate also
@@ -127,10 +128,13 @@ class RelocalizerConfig:
     # corridor of bench_aliasing.py were 0.03 and 0.24 farther; non-aliases 0.11 (median) and 0.56 (p90).
     rival_descriptor_margin: float = 0.3
     spectra_cache_mb: float = 64.0  # keep the places' yaw-feature spectra up to this size (3deg-eq)
-    # 3deg-eq: each place's correlation is the Gaussian-weighted mean of its trajectory neighbours' (σ in
-    # metres; 0: the place's own), threedeg.model.yaw.consensus_correlation — yaw MAE before refinement 3.41°
-    # → 2.54° on the held-out worlds of benchmarks/bench_learning.py, σ chosen on the training worlds.
-    yaw_consensus_sigma_m: float = 2.0
+    # 3deg-eq: each place's correlation the Gaussian-weighted mean of its trajectory neighbours' (σ in metres),
+    # threedeg.model.yaw.consensus_correlation; 0: the place's own. Off by default: it lowers the yaw error
+    # before refinement (bench_learning.py, shipped model: 1.60° → 1.50° at σ 2 m; 3.41° → 2.54° for the
+    # model before), but the engine tries the half turn and the second peak anyway — success on the 120
+    # held-out queries of bench_learning --refine was 98 with and without it — and it cost 3.3 ms more per
+    # query in the search stage (bench_engine.py, unseen tunnel: median 4.9 vs 1.6 ms).
+    yaw_consensus_sigma_m: float = 0.0
     threads: int = 1  # registration threads
     # "engine": the prepared map, coarse-to-fine GICP (threedeg.refine.refine); "paper": the authors'
     # later settings, target rebuilt per query (threedeg.refine.refine_paper), for comparison only.
