@@ -225,6 +225,8 @@ def main() -> None:
             "refine_median_ratio": round(paper["median_ms_by_stage"]["refine"]
                                          / max(ours_same["median_ms_by_stage"]["refine"], 1e-6), 2),
             "success_rate": {"engine": ours_same["success_rate"], "paper": paper["success_rate"]},
+            "wrong": {"engine": ours_same["wrong"], "paper": paper["wrong"]},
+            "not_localized": {"engine": ours_same["not_localized"], "paper": paper["not_localized"]},
             "latency_ms": {"engine": ours_same["latency_ms"], "paper": paper["latency_ms"]},
         },
         "refinement_from_good_seeds": seeded,

@@ -6,11 +6,13 @@
     python -m threedeg.train.recipe finetune DATA_DIR MODEL_DIR OUT   # stage 2 again from a model, then re-fit
         # (--epochs N first continues stage 1 from the model: hard negatives, lr --lr, new triplets by --seed)
 
-The shipped model is `train --variant 3deg-eq --epochs 8 --epochs-stage2 3 --triplets 4096` (21 min of epochs on
-2 cores), then `finetune` of that (5 stage-2 epochs at lr 1e-4), whose last step re-fits the classifier; its card
-lists the settings of each step. The paper's networks for comparison: `train --variant 3deg --epochs 8
---epochs-stage2 2 --triplets 8192 --oreos-out OREOS_DIR` (its yaw head needs the roll curriculum of
-threedeg.train.loop, on by default). Image caches (--cache) are keyed by the partition settings
+The shipped model is, in order: `train --variant 3deg-eq --epochs 8 --epochs-stage2 3 --triplets 4096` (21 min of
+epochs on 2 cores); `finetune` of that (5 stage-2 epochs at lr 1e-4); `finetune --epochs 10 --epochs-stage2 0
+--lr 3e-4 --triplets 4096 --seed 1` (10 more stage-1 epochs, 46 min on one thread); `finetune --epochs-stage2 5
+--triplets 2048 --seed 2` (9 min). Each finetune ends by re-fitting the classifier; the card says why it ships.
+The paper's networks for comparison: `train --variant 3deg --epochs 10 --epochs-stage2 3 --triplets 8192
+--oreos-out OREOS_DIR` (75 min on one thread; its yaw head needs the roll curriculum of threedeg.train.loop, on
+by default). Image caches (--cache) are keyed by the partition settings
 (threedeg.train.data.CACHE_VERSION), so the network sees the submaps the database will cut.
 
 Validation worlds are never trained on: other seeds of the procedural presets (new layouts) and a real
