@@ -1,12 +1,11 @@
 """Re-localization: scan → descriptor → top-k places → yaw → T0 → registration → verified pose (DESIGN.md §1).
 
 For each retrieved place i (nearest in q first) the yaw head gives δθ with T_place_query ≈ R_z(δθ) (3deg-eq:
-the correlation peak; optionally with the place's trajectory neighbours' correlations summed in —
-yaw_consensus_sigma_m),
-so the seed is T0 = T_map_place_i @ R_z(δθ). Registration (threedeg.refine) moves the scan from T0 onto the map;
-the verification (inlier fraction and point-to-plane residual) accepts or rejects it, and a rejected
-candidate passes the turn to the next one. A corridor looks alike from both ends, so every candidate also
-brings the yaw + 180° hypothesis (and the model's second yaw peak, when it gives one). The seeds of the
+the correlation peak; optionally with the place's trajectory neighbours' correlations summed in,
+yaw_consensus_sigma_m), so the seed is T0 = T_map_place_i @ R_z(δθ). Registration (threedeg.refine) moves the
+scan from T0 onto the map; the verification (inlier fraction and point-to-plane residual) accepts or rejects
+it, and a rejected candidate passes the turn to the next one. A corridor looks alike from both ends, so every
+candidate also brings the yaw + 180° hypothesis (and the model's second yaw peak, when it gives one). The seeds of the
 `candidate_pool` places nearest in q (the top-k and beyond) are pre-scored together at their seed — how
 much of the scan lands near the map, one grid lookup per point (refine.NearMapGrid) — and registered best
 first, by pre-score less a penalty for descriptor distance, a few at most: a weak descriptor then costs a
@@ -132,8 +131,8 @@ class RelocalizerConfig:
     # threedeg.model.yaw.consensus_correlation; 0: the place's own. Off by default: it lowers the yaw error
     # before refinement (bench_learning.py, shipped model: 1.60° → 1.50° at σ 2 m; 3.41° → 2.54° for the
     # model before), but the engine tries the half turn and the second peak anyway — success on the 120
-    # held-out queries of bench_learning --refine was 98 with and without it — and it cost 3.3 ms more per
-    # query in the search stage (bench_engine.py, unseen tunnel: median 4.9 vs 1.6 ms).
+    # held-out queries of bench_learning --refine was 98 with and without it — and it cost 3 ms more per
+    # query in the search stage (bench_engine.py, unseen tunnel: median 4.9 vs 1.9 ms).
     yaw_consensus_sigma_m: float = 0.0
     threads: int = 1  # registration threads
     # "engine": the prepared map, coarse-to-fine GICP (threedeg.refine.refine); "paper": the authors'
