@@ -174,6 +174,7 @@ def main(argv=None):
                    help="sampling seed; give another than the model's own so that its triplets are new")
     f.add_argument("--epochs-stage2", type=int, default=5)
     f.add_argument("--lr-stage2", type=float, default=1e-4)
+    f.add_argument("--cls-weight", type=float, default=None, help="weight of the classifier loss in stage 2")
     f.add_argument("--threads", type=int, default=None)
     f.add_argument("--cache", type=Path, default=None, help="range-image cache shared between runs")
     sh = sub.add_parser("ship", help="copy a trained model folder into the package as the default")
@@ -216,7 +217,8 @@ def main(argv=None):
             return 2
         cfg = replace(TrainConfig(), epochs=a.epochs, lr=a.lr, epochs_stage2=a.epochs_stage2, lr_stage2=a.lr_stage2,
                       hard_after=0.0, **({"threads": a.threads} if a.threads else {}),
-                      **({"triplets_per_epoch": a.triplets} if a.triplets else {}))
+                      **({"triplets_per_epoch": a.triplets} if a.triplets else {}),
+                      **({"cls_weight": a.cls_weight} if a.cls_weight is not None else {}))
         steps = ([f"{a.epochs} stage-1 epochs at lr {a.lr:g}"] if a.epochs else []) + \
             ([f"{a.epochs_stage2} stage-2 epochs at lr {a.lr_stage2:g}"] if a.epochs_stage2 else [])
         run_training(train, a.out, variant, init=a.model, val=val, config=cfg, progress=False, cache_dir=a.cache,
