@@ -262,6 +262,7 @@ class Relocalizer:
             self._neighbours = nb = place_neighbours(db.poses, config.yaw_consensus_sigma_m)
             self._map_spectra = ((lambda ix: to_map_frame(spectra(db.w[ix]), nb.heading[ix]))
                                  if self._w_spectra is None else to_map_frame(self._w_spectra, nb.heading))
+            self._w_spectra = None  # _yaws uses the map-frame copy alone: don't keep both
         self.class_names = tuple(getattr(db.model, "classes", ("straight", "junction", "turn")))
 
     # ------------------------------------------------------------------------------------ stages
