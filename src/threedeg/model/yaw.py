@@ -125,7 +125,7 @@ def place_neighbours(poses: np.ndarray, sigma_m: float, max_dz_m: float = 3.0) -
     poses = np.asarray(poses, dtype=np.float64)
     n = len(poses)
     xyz = poses[:, :3, 3]
-    heading = np.arctan2(poses[:, 1, 0], poses[:, 0, 0])
+    heading = np.arctan2(poses[:, 1, 0], poses[:, 0, 0])  # geometry.yaw_of of every pose at once
     if sigma_m <= 0 or n == 0:
         return PlaceNeighbours(csr_matrix(identity(n, format="csr")), heading)
     pairs = cKDTree(xyz[:, :2]).query_pairs(3.0 * sigma_m, output_type="ndarray")
@@ -137,11 +137,16 @@ def place_neighbours(poses: np.ndarray, sigma_m: float, max_dz_m: float = 3.0) -
     return PlaceNeighbours(csr_matrix((np.concatenate([w, w, np.ones(n)]), (rows, cols)), shape=(n, n)), heading)
 
 
+def _heading_ramp(heading: np.ndarray, n_freqs: int, sign: float) -> np.ndarray:
+    """(K, F) phase e^{sign·i f ψ} of a turn by each heading ψ, for spectra of F frequencies."""
+    freqs = np.arange(n_freqs, dtype=np.float64)
+    return np.exp(sign * 1j * np.asarray(heading, np.float64)[:, None] * freqs[None, :])
+
+
 def to_map_frame(f_places: np.ndarray, heading: np.ndarray) -> np.ndarray:
     """Place spectra (K, C, F) turned from each place's frame into the map's: × e^{+i f ψ} (complex64). Done
     once per database (or per place on demand), so that a query's consensus needs no per-neighbour phase."""
-    freqs = np.arange(np.shape(f_places)[-1], dtype=np.float64)
-    ramp = np.exp(1j * np.asarray(heading, np.float64)[:, None] * freqs[None, :]).astype(np.complex64)
+    ramp = _heading_ramp(heading, np.shape(f_places)[-1], +1.0).astype(np.complex64)
     return (np.asarray(f_places) * ramp[:, None, :]).astype(np.complex64, copy=False)
 
 
@@ -162,7 +167,6 @@ def consensus_correlation(f_query: np.ndarray, map_spectra, neighbours: PlaceNei
     f_map = map_spectra(unique) if callable(map_spectra) else np.asarray(map_spectra)[unique]
     cross = (f_map * np.conj(f_query)[None]).sum(axis=1)  # (U, F), once per place
     total = sub[:, unique] @ cross  # (K, F)
-    freqs = np.arange(cross.shape[-1], dtype=np.float64)
-    total *= np.exp(-1j * neighbours.heading[places][:, None] * freqs[None, :])  # into each place's frame
+    total *= _heading_ramp(neighbours.heading[places], cross.shape[-1], -1.0)  # into each place's frame
     norm = np.asarray(sub.sum(axis=1)).reshape(-1)
     return np.fft.irfft(total, n=cols, axis=-1) / norm[:, None]
