@@ -32,6 +32,8 @@ from threedeg.train.recipe import VAL_WORLDS
 
 PAPER = {"yaw_mae_deg": "14.7–17.4", "classifier_recall": "0.89–0.92"}
 VARIANTS = ("oreos", "3deg", "3deg-eq")
+# σ of the neighbour-consensus yaw printed for 3deg-eq (chosen on the training worlds, threedeg.model.yaw).
+CONSENSUS_SIGMA_M = 2.0
 
 
 def latency_ms(models: dict[str, DescriptorModel], image: np.ndarray, rounds: int = 9,
@@ -56,7 +58,7 @@ def latency_ms(models: dict[str, DescriptorModel], image: np.ndarray, rounds: in
 
 
 def evaluate_variant(model: DescriptorModel, seqs, rolled: bool, seed: int = 1234,
-                     consensus_sigma_m: float = 2.0) -> dict:
+                     consensus_sigma_m: float = CONSENSUS_SIGMA_M) -> dict:
     rng = np.random.default_rng(seed)
     per, probs, labels = [], [], []
     consensus = model.variant == "3deg-eq" and consensus_sigma_m > 0
@@ -126,7 +128,7 @@ def main(argv=None) -> int:
     ap.add_argument("--refine", action="store_true")
     ap.add_argument("--refine-queries", type=int, default=30, help="queries per world for --refine")
     ap.add_argument("--worlds", nargs="*", default=None, help="only these held-out worlds (folder names)")
-    ap.add_argument("--consensus-sigma", type=float, default=2.0,
+    ap.add_argument("--consensus-sigma", type=float, default=CONSENSUS_SIGMA_M,
                     help="σ (m) of the neighbour-consensus yaw of 3deg-eq (0: off; the engine's "
                          "RelocalizerConfig.yaw_consensus_sigma_m, off there by default)")
     a = ap.parse_args(argv)

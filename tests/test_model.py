@@ -172,7 +172,6 @@ def test_correlation_torch_matches_numpy_and_second_peak_for_symmetric_signal():
     assert np.degrees(-yaw_from_correlation(c).yaw_rad[0]) * 64 / 360 == pytest.approx(10.3, abs=0.1)
 
 
-
 def test_consensus_turns_neighbours_into_the_place_frame_and_breaks_a_half_turn_tie():
     """Places along a drift with other headings: the features each sees are the world's, rolled by its heading
     (a cloud turned by +α is a roll by −α·W/2π, so a sensor turned by ψ sees the world rolled by +ψ·W/2π).
@@ -213,6 +212,7 @@ def test_consensus_turns_neighbours_into_the_place_frame_and_breaks_a_half_turn_
     err = (est.yaw_rad - truth[[1, 4]] + np.pi) % (2 * np.pi) - np.pi
     assert np.all(np.abs(err) <= col / 2), np.degrees(err)
     assert est.score[0] < 1.0 and est.score[1] == pytest.approx(1.0, abs=1e-4)
+
 
 @pytest.mark.parametrize("variant", ["oreos", "3deg", "3deg-eq"])
 def test_onnx_agrees_with_pytorch(tmp_path, variant):

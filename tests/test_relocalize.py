@@ -110,7 +110,6 @@ def test_turned_and_moved_scan_is_located(sim_world):
         assert len(res.candidates) == 10 and res.timing_ms["total"] > 0
 
 
-
 def test_neighbour_consensus_yaw_locates_and_seeds_within_a_few_degrees(sim_world):
     """With the consensus yaw on (RelocalizerConfig.yaw_consensus_sigma_m), the candidates' yaw before refinement
     at the true place is within 5° of the truth and the scan is located as without it."""
@@ -135,6 +134,7 @@ def test_neighbour_consensus_yaw_locates_and_seeds_within_a_few_degrees(sim_worl
             assert np.degrees(err) < 5.0, f"place {i}: yaw before refinement {np.degrees(err):.1f}° off"
             checked += 1
     assert checked >= 2
+
 
 def test_scan_from_outside_the_map_is_not_localized(sim_world, tmp_path, capsys):
     from threedeg.io import write_points

@@ -54,7 +54,8 @@ CLASSIFIER_WORLDS: list[tuple[str, str, int, float | None, str | None]] = [
     ("cave-a-1", str(SHARED / "tiles/subt-cave/type_a"), 1, 0.191, "y"),
     # More layouts of the same sources (new seeds), for the classifier only: scored on the same ten leave-one-world-
     # out folds (the worlds above and TRAIN_WORLDS, each left out in turn, held-out worlds untouched), the shipped
-    # model's re-fit went from CV macro recall 0.820 to 0.843 with the first seven and 0.846 with all thirteen.
+    # model's re-fit went from CV macro recall 0.820 to 0.843 with seven of them (cave-a-2, cave-b-1, tunnel-1,
+    # mine-1, corridor-1, tiny-tunnel-2, t-junction-2) and 0.846 with all thirteen.
     ("cave-a-2", str(SHARED / "tiles/subt-cave/type_a"), 2, 0.191, "y"),
     ("cave-a-3", str(SHARED / "tiles/subt-cave/type_a"), 3, 0.191, "y"),
     ("cave-b-1", str(SHARED / "tiles/subt-cave/type_b"), 1, 0.311, "y"),
