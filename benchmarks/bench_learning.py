@@ -57,8 +57,14 @@ def latency_ms(models: dict[str, DescriptorModel], image: np.ndarray, rounds: in
     return {v: float(np.median(t)) for v, t in per_round.items()}
 
 
+def world_kinds(dirs) -> dict[str, str]:
+    """Folder name → "mesh" (a real mine's surface) or "procedural" (threedeg.sim's presets), from meta.json."""
+    return {Path(d).name: "mesh" if json.loads((Path(d) / "meta.json").read_text()).get("world_kind") == "mesh"
+            else "procedural" for d in dirs}
+
+
 def evaluate_variant(model: DescriptorModel, seqs, rolled: bool, seed: int = 1234,
-                     consensus_sigma_m: float = CONSENSUS_SIGMA_M) -> dict:
+                     consensus_sigma_m: float = CONSENSUS_SIGMA_M, kinds: dict[str, str] | None = None) -> dict:
     rng = np.random.default_rng(seed)
     per, probs, labels = [], [], []
     consensus = model.variant == "3deg-eq" and consensus_sigma_m > 0
@@ -90,6 +96,13 @@ def evaluate_variant(model: DescriptorModel, seqs, rolled: bool, seed: int = 123
     if probs:  # where the classifier fails: per held-out world, and the pooled confusion matrix
         out["classifier_per_world"] = {s.name: classifier_recall(p, lab)["classifier_recall"]
                                        for s, p, lab in zip(seqs, probs, labels)}
+        # Pooled by world kind: the procedural presets' labels follow their drift graph exactly; a mesh's come
+        # from a skeleton of its free space (threedeg.sim.mesh_world), so the two are told apart.
+        kind_of = [(kinds or {}).get(s.name, "procedural") for s in seqs]
+        out["classifier_per_kind"] = {
+            k: classifier_recall(np.concatenate([p for p, kk in zip(probs, kind_of) if kk == k]),
+                                 np.concatenate([lab for lab, kk in zip(labels, kind_of) if kk == k]))
+            ["classifier_recall"] for k in sorted(set(kind_of))}
         out["classifier_confusion"] = confusion(np.argmax(np.concatenate(probs), axis=1),
                                                 np.concatenate(labels)).tolist()
     return out
@@ -135,6 +148,7 @@ def main(argv=None) -> int:
     val_dirs = [a.data / n for n, _, _ in VAL_WORLDS if (a.data / n / "meta.json").exists()
                 and (a.worlds is None or n in a.worlds)]
     models = {v: DescriptorModel.load(a.models / v) for v in VARIANTS if (a.models / v / "config.json").exists()}
+    kinds = world_kinds(val_dirs)
     if not models or not val_dirs:
         raise SystemExit(f"need model folders under {a.models} and validation worlds under {a.data}")
     cache = a.cache or (a.data / ".cache")
@@ -145,8 +159,8 @@ def main(argv=None) -> int:
         hist = m.config.get("training", {}).get("history", [])
         if latency_image is None:
             latency_image = seqs[0].scan_images[0]
-        r = {"recorded": evaluate_variant(m, seqs, False, consensus_sigma_m=a.consensus_sigma),
-             "random_yaw": evaluate_variant(m, seqs, True, consensus_sigma_m=a.consensus_sigma),
+        r = {"recorded": evaluate_variant(m, seqs, False, consensus_sigma_m=a.consensus_sigma, kinds=kinds),
+             "random_yaw": evaluate_variant(m, seqs, True, consensus_sigma_m=a.consensus_sigma, kinds=kinds),
              "size_mb": sum(p.stat().st_size for p in m.folder.iterdir() if p.is_file()) / 1e6,
              "epoch_seconds": float(np.mean([h["seconds"] for h in hist])) if hist else None,
              "epochs": len(hist)}
@@ -189,6 +203,8 @@ def main(argv=None) -> int:
             PAPER["classifier_recall"])
         for i, cls in enumerate(CLASSES):
             row(f"  recall {cls}", lambda r, c=cond, i=i: r[c]["classifier_recall_per_class"][i], "{:.3f}")
+        for k in sorted(set(kinds.values())):
+            row(f"  macro recall {k} worlds", lambda r, c=cond, k=k: r[c]["classifier_per_kind"][k], "{:.3f}")
         for d in val_dirs:
             row(f"  macro recall {d.name}", lambda r, c=cond, n=d.name: r[c]["classifier_per_world"][n], "{:.3f}")
     print("-- cost")

@@ -178,6 +178,8 @@ def main(argv=None):
     f.add_argument("--cls-weight", type=float, default=None, help="weight of the classifier loss in stage 2")
     f.add_argument("--threads", type=int, default=None)
     f.add_argument("--cache", type=Path, default=None, help="range-image cache shared between runs")
+    f.add_argument("--with-classifier-worlds", action="store_true",
+                   help="train the descriptor on CLASSIFIER_WORLDS too (default: TRAIN_WORLDS alone)")
     sh = sub.add_parser("ship", help="copy a trained model folder into the package as the default")
     sh.add_argument("model", type=Path)
     sh.add_argument("--why", type=Path, required=True, help="Markdown: why this variant ships (measured)")
@@ -222,6 +224,8 @@ def main(argv=None):
                       **({"cls_weight": a.cls_weight} if a.cls_weight is not None else {}))
         steps = ([f"{a.epochs} stage-1 epochs at lr {a.lr:g}"] if a.epochs else []) + \
             ([f"{a.epochs_stage2} stage-2 epochs at lr {a.lr_stage2:g}"] if a.epochs_stage2 else [])
+        if a.with_classifier_worlds:
+            train = classifier_train_dirs(a.data)
         run_training(train, a.out, variant, init=a.model, val=val, config=cfg, progress=False, cache_dir=a.cache,
                      seed=a.seed, note=f"Fine-tuned from {a.model}: {' then '.join(steps)} "
                                        f"({cfg.triplets_per_epoch} triplets each, sampling seed {a.seed}).")
