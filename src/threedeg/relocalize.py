@@ -450,17 +450,25 @@ class Relocalizer:
     def _look_for_rivals(self, obs, scan, probe, search: _Search) -> None:
         """Register a few untried seeds away from the best verified pose (see RelocalizerConfig.rival_*)."""
         cfg = self.config
-        _, accepted, accepted_distance = max(search.verified, key=lambda r: r[1].verification.fitness)
+        accepted_place, accepted, accepted_distance = max(search.verified, key=lambda r: r[1].verification.fitness)
         best = accepted.pose
+        accepted_q = self.db.q[int(np.flatnonzero(self.db.place_ids == accepted_place)[0])]
         away = []
         # An alias looks alike to the descriptor too, so rival seeds are gathered nearest in q first (then
         # by pre-score), and a place much farther from the scan in q than the accepted one is none. In a
         # featureless corridor every seed along it overlaps the scan about as well (exact overlaps
         # 0.96–0.97 at 1 m), so an order by overlap alone registered a seed from the middle while the other
         # end, turned 180° and the second place in q, fitted as well (bench_aliasing.py, straight, seed 0).
-        for _score, i, distance, T0 in sorted(search.untried, key=lambda u: (u[2], -u[0])):
+        # "Nearest in q" is to the scan or to the accepted place, whichever is nearer: where the descriptor
+        # ranked the true place low (its seed accepted late in the pool), its twin in a repeating map is as
+        # far from the scan but next to the accepted place (test_relocalize's twin tunnels).
+        untried = search.untried
+        to_accepted = np.linalg.norm(self.db.q[[u[1] for u in untried]] - accepted_q, axis=1) if untried else []
+        nearness = [(min(u[2], float(a)), -u[0]) for u, a in zip(untried, to_accepted)]
+        for n in sorted(range(len(untried)), key=nearness.__getitem__):
+            _score, i, distance, T0 = untried[n]
             if distance > accepted_distance + cfg.rival_descriptor_margin:
-                break
+                continue
             dt, dr = relative_pose_error(T0, best)
             if dt >= cfg.rival_seed_m or dr >= cfg.rival_seed_deg:  # nearer ones converge to the same pose
                 away.append((i, distance, T0))
@@ -570,7 +578,9 @@ def cmd_locate(scan: Path, db: Path, top_k: int = 10, json_out: bool = False) ->
 def format_result(result: RelocalizationResult) -> str:
     t = result.timing_ms
     if not result.success:
-        best = max((c.fitness or 0.0 for c in result.candidates), default=0.0)
+        # The pose a reason is about may come from a place of the pool beyond the top-k candidates.
+        best = max([c.fitness or 0.0 for c in result.candidates]
+                   + ([result.rejected.fitness] if result.rejected is not None else []), default=0.0)
         why = result.describe_reason()
         return (f"not localized: {len(result.candidates)} candidates, {result.attempts} registrations, "
                 f"best fitness {best:.2f}{': ' + why if why else ''} ({t['total']:.0f} ms)")
