@@ -34,6 +34,8 @@ PAPER = {"yaw_mae_deg": "14.7–17.4", "classifier_recall": "0.89–0.92"}
 VARIANTS = ("oreos", "3deg", "3deg-eq")
 # σ of the neighbour-consensus yaw printed for 3deg-eq (chosen on the training worlds, threedeg.model.yaw).
 CONSENSUS_SIGMA_M = 2.0
+# Classifier recall is also printed on the scans farther than this from a label change (see evaluate_variant).
+CORE_DISTANCE_M = 3.0
 
 
 def latency_ms(models: dict[str, DescriptorModel], image: np.ndarray, rounds: int = 9,
@@ -57,6 +59,13 @@ def latency_ms(models: dict[str, DescriptorModel], image: np.ndarray, rounds: in
     return {v: float(np.median(t)) for v, t in per_round.items()}
 
 
+def label_change_distance(positions: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Per scan, the distance (m) to the nearest scan of the same sequence with another label (inf if none)."""
+    d = np.linalg.norm(positions[:, None, :] - positions[None, :, :], axis=-1)
+    d[labels[:, None] == labels[None, :]] = np.inf
+    return d.min(axis=1) if len(d) else np.zeros(0)
+
+
 def world_kinds(dirs) -> dict[str, str]:
     """Folder name → "mesh" (a real mine's surface) or "procedural" (threedeg.sim's presets), from meta.json."""
     return {Path(d).name: "mesh" if json.loads((Path(d) / "meta.json").read_text()).get("world_kind") == "mesh"
@@ -66,7 +75,7 @@ def world_kinds(dirs) -> dict[str, str]:
 def evaluate_variant(model: DescriptorModel, seqs, rolled: bool, seed: int = 1234,
                      consensus_sigma_m: float = CONSENSUS_SIGMA_M, kinds: dict[str, str] | None = None) -> dict:
     rng = np.random.default_rng(seed)
-    per, probs, labels = [], [], []
+    per, probs, labels, far = [], [], [], []
     consensus = model.variant == "3deg-eq" and consensus_sigma_m > 0
     for s in seqs:
         q_imgs, q_poses = roll_queries(s.scan_images, s.scan_poses, rng) if rolled else (s.scan_images,
@@ -80,6 +89,7 @@ def evaluate_variant(model: DescriptorModel, seqs, rolled: bool, seed: int = 123
         if queries.class_probs is not None:
             probs.append(queries.class_probs)
             labels.append(s.scan_labels)
+            far.append(label_change_distance(s.scan_poses[:, :3, 3], s.scan_labels) > CORE_DISTANCE_M)
     n = np.array([r["queries"] for r in per], float)
     avg = lambda key: float(np.nansum([r[key] * k for r, k in zip(per, n)]) / n.sum())  # noqa: E731
     out = {"queries": int(n.sum()),
@@ -102,6 +112,12 @@ def evaluate_variant(model: DescriptorModel, seqs, rolled: bool, seed: int = 123
         out["classifier_per_kind"] = {
             k: classifier_recall(np.concatenate([p for p, kk in zip(probs, kind_of) if kk == k]),
                                  np.concatenate([lab for lab, kk in zip(labels, kind_of) if kk == k]))
+            ["classifier_recall"] for k in sorted(set(kind_of))}
+        # The same away from label changes: a scan within CORE_DISTANCE_M of a scan labelled otherwise sees both
+        # (the rule's boundary is a line drawn through a gradual change), so misses there say less.
+        out["classifier_core_per_kind"] = {
+            k: classifier_recall(np.concatenate([p[f] for p, f, kk in zip(probs, far, kind_of) if kk == k]),
+                                 np.concatenate([lab[f] for lab, f, kk in zip(labels, far, kind_of) if kk == k]))
             ["classifier_recall"] for k in sorted(set(kind_of))}
         out["classifier_confusion"] = confusion(np.argmax(np.concatenate(probs), axis=1),
                                                 np.concatenate(labels)).tolist()
@@ -205,6 +221,8 @@ def main(argv=None) -> int:
             row(f"  recall {cls}", lambda r, c=cond, i=i: r[c]["classifier_recall_per_class"][i], "{:.3f}")
         for k in sorted(set(kinds.values())):
             row(f"  macro recall {k} worlds", lambda r, c=cond, k=k: r[c]["classifier_per_kind"][k], "{:.3f}")
+            row(f"    > {CORE_DISTANCE_M:g} m from a label change", lambda r, c=cond, k=k:
+                r[c]["classifier_core_per_kind"][k], "{:.3f}")
         for d in val_dirs:
             row(f"  macro recall {d.name}", lambda r, c=cond, n=d.name: r[c]["classifier_per_world"][n], "{:.3f}")
     print("-- cost")
