@@ -8,11 +8,15 @@
 
 The shipped model is, in order: `train --variant 3deg-eq --epochs 8 --epochs-stage2 3 --triplets 4096` (21 min of
 epochs on 2 cores); `finetune` of that (5 stage-2 epochs at lr 1e-4); `finetune --epochs 10 --epochs-stage2 0
---lr 3e-4 --triplets 4096 --seed 1` (10 more stage-1 epochs, 46 min on one thread); `finetune --epochs-stage2 5
---triplets 2048 --seed 2` (9 min). Each finetune ends by re-fitting the classifier; the card says why it ships.
+--lr 3e-4 --triplets 4096 --seed 1` (10 more stage-1 epochs, 46 min on one thread; call it EQ_CONT); then, with
+the descriptor trained on CLASSIFIER_WORLDS too (`--with-classifier-worlds`), from EQ_CONT `finetune
+--epochs-stage2 5 --triplets 2048 --seed 2`, `finetune --epochs-stage2 5 --triplets 2048 --seed 3` and `finetune
+--epochs 6 --epochs-stage2 4 --lr 3e-4 --triplets 4096 --seed 5` (41 min). Each finetune ends by re-fitting the
+classifier; the card says why it ships.
 The paper's networks for comparison: `train --variant 3deg --epochs 10 --epochs-stage2 3 --triplets 8192
 --oreos-out OREOS_DIR` (75 min on one thread; its yaw head needs the roll curriculum of threedeg.train.loop, on
-by default). Image caches (--cache) are keyed by the partition settings
+by default), then for 3deg `finetune --epochs-stage2 10 --triplets 2048 --seed 2 --with-classifier-worlds`
+(11 min, classifier 0.831 → 0.871). Image caches (--cache) are keyed by the partition settings
 (threedeg.train.data.CACHE_VERSION), so the network sees the submaps the database will cut.
 
 Validation worlds are never trained on: other seeds of the procedural presets (new layouts) and a real
@@ -44,7 +48,8 @@ VAL_WORLDS: list[tuple[str, str, int]] = [
     ("val-tiny-tunnel-9", "tiny-tunnel", 9),
     ("val-gm-kum-0", str(SHARED / "mines/gm-kum/GM-KUM.stl"), 0),
 ]
-# Extra worlds for the classifier re-fit only (threedeg.train.classifier), as (name, world, seed, scale, up axis):
+# Extra worlds for the classifier re-fit (threedeg.train.classifier) and, with `finetune --with-classifier-worlds`,
+# for the descriptor too (the shipped model's last steps), as (name, world, seed, scale, up axis):
 # worlds composed of the DARPA SubT cave tiles (real rock surfaces, junction/turn geometry; the tiles' scale and
 # Y-up axes from /work/shared/data/README.md). On the frozen q of the shipped 3deg-eq model they raised held-out
 # macro recall from 0.840 ± 0.014 to 0.882 ± 0.005 (3 seeds; GM-KUM 0.54 → 0.64), benchmarks/bench_classifier.py.
