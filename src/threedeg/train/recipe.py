@@ -16,7 +16,7 @@ classifier; the card says why it ships.
 The paper's networks for comparison: `train --variant 3deg --epochs 10 --epochs-stage2 3 --triplets 8192
 --oreos-out OREOS_DIR` (75 min on one thread; its yaw head needs the roll curriculum of threedeg.train.loop, on
 by default), then for 3deg `finetune --epochs-stage2 10 --triplets 2048 --seed 2 --with-classifier-worlds`
-(11 min, classifier 0.831 → 0.871). Image caches (--cache) are keyed by the partition settings
+(11 min; classifier 0.831 → 0.871 at a random yaw). Image caches (--cache) are keyed by the partition settings
 (threedeg.train.data.CACHE_VERSION), so the network sees the submaps the database will cut.
 
 Validation worlds are never trained on: other seeds of the procedural presets (new layouts) and a real
