@@ -9,7 +9,7 @@ Every figure comes from the exported ONNX models through threedeg.model.runtime 
 recall@1/5/25 (3 m), yaw MAE/STD before refinement (on the true nearest place; and on top-1 hits; for 3deg-eq
 also with the neighbouring places' consensus — the engine's RelocalizerConfig.yaw_consensus_sigma_m),
 classifier macro recall, descriptor latency (one scan, 1 thread, the variants taking turns), model size and
-training time per epoch.
+training time per epoch (of the model's last training run: a fine-tune's epochs, when it was fine-tuned).
 Queries are scored twice: as recorded by the simulator, and turned by a random yaw (seeded).
 With --refine, also the success rate after refinement (< 0.5 m, < 5°) through threedeg.relocalize.
 """
@@ -229,7 +229,7 @@ def main(argv=None) -> int:
     row("descriptor latency, 1 thread (ms)", lambda r: r["latency_ms"], "{:.2f}",
         f"load average {load[0]:.2f} → {load[1]:.2f}")
     row("model size (MB)", lambda r: r["size_mb"], "{:.2f}")
-    row("training time per epoch (s)", lambda r: r["epoch_seconds"], "{:.0f}")
+    row("s per epoch, last training run", lambda r: r["epoch_seconds"], "{:.0f}")
     row("epochs", lambda r: r["epochs"], "{:d}")
     if a.refine:
         row("success after refinement", lambda r: r["refine"]["success_rate"], "{:.3f}")
