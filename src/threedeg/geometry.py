@@ -92,6 +92,12 @@ def yaw_of(T: np.ndarray) -> float:
     return float(np.arctan2(x_axis[1], x_axis[0]))
 
 
+def yaw_of_rotation(R: np.ndarray) -> np.ndarray:
+    """Heading of rotation(s) (..., 3, 3): the angle of the rotated x axis about z, radians (yaw_of for stacks)."""
+    R = np.asarray(R, dtype=float)
+    return np.arctan2(R[..., 1, 0], R[..., 0, 0])
+
+
 def wrap_angle(a):
     """Wrap radians into [-π, π)."""
     return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi

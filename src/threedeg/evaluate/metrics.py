@@ -24,6 +24,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from threedeg.geometry import yaw_of_rotation
+
 HIT_RADIUS_M = 3.0
 SUCCESS_TRANSLATION_M = 0.5
 SUCCESS_ROTATION_DEG = 5.0
@@ -70,12 +72,6 @@ def recall_at_k(ranks: np.ndarray, ks=RECALL_KS) -> dict[int, float]:
 def wrap_deg(a):
     """Wrap degrees into [−180, 180)."""
     return (np.asarray(a, dtype=float) + 180.0) % 360.0 - 180.0
-
-
-def yaw_of_rotation(R: np.ndarray) -> np.ndarray:
-    """Heading of rotation(s) (..., 3, 3): the angle of the rotated x axis about z, radians."""
-    R = np.asarray(R, dtype=float)
-    return np.arctan2(R[..., 1, 0], R[..., 0, 0])
 
 
 def true_relative_yaw(T_map_place: np.ndarray, T_map_query: np.ndarray) -> np.ndarray:

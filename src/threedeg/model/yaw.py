@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from threedeg.geometry import yaw_of_rotation
+
 
 @dataclass
 class YawEstimate:
@@ -125,7 +127,7 @@ def place_neighbours(poses: np.ndarray, sigma_m: float, max_dz_m: float = 3.0) -
     poses = np.asarray(poses, dtype=np.float64)
     n = len(poses)
     xyz = poses[:, :3, 3]
-    heading = np.arctan2(poses[:, 1, 0], poses[:, 0, 0])  # geometry.yaw_of of every pose at once
+    heading = yaw_of_rotation(poses[:, :3, :3])
     if sigma_m <= 0 or n == 0:
         return PlaceNeighbours(csr_matrix(identity(n, format="csr")), heading)
     pairs = cKDTree(xyz[:, :2]).query_pairs(3.0 * sigma_m, output_type="ndarray")
