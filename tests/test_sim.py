@@ -147,6 +147,53 @@ def test_turn_labels_at_a_bend():
     assert labels == ["turn", "straight", "straight"]
 
 
+def test_bends_cut_wide_stay_turns_and_are_open_past_the_corner():
+    # A network of turns only, every turn cut wide (a bay outside the corner or a stub past it): the bays are
+    # cavities in the surface, none of them is part of the route graph, and the corners are still labelled turn.
+    from dataclasses import replace
+
+    from threedeg.sim.network import GrowthConfig, grow_network
+
+    style = DriftStyle(bend_bay_prob=1.0, niche_prob=0.0, chamber_prob=0.0, ramp_prob=0.0, rough_prob=0.0,
+                       roughness_m=(0.05, 0.05), width_m=(4.0, 4.0))
+    cfg = replace(GrowthConfig(style=style), events=(("turn", 1.0),), target_length_m=90.0)
+    g = grow_network(cfg, np.random.default_rng(3))
+    assert len(g.junction_nodes()) == 0 and len(g.features) >= 2
+    rays = Raycaster(build_surface(g, seed=1))
+    for a, b, _width, _height in g.features:
+        # The corner is the route node nearest the bay; the drift turns there.
+        k = int(np.argmin(np.linalg.norm(g.nodes[:, :2] - 0.5 * (a[:2] + b[:2]), axis=1)))
+        assert np.linalg.norm(g.nodes[k, :2] - 0.5 * (a[:2] + b[:2])) < 2.5 * 4.0
+        assert label_positions(g, g.nodes[k:k + 1])[0] == "turn"
+        # Free space reaches past the drift's wall (half its width, 2 m) towards the bay's far end.
+        origin = g.nodes[k] + np.array([0.0, 0.0, 1.2])
+        far = b + np.array([0.0, 0.0, 1.2])
+        d = (far - origin) / np.linalg.norm(far - origin)
+        dist, _ = rays.cast(origin[None], d[None])
+        assert dist[0] > 2.0 + 0.8, (a, b, dist[0])
+    rays.close()
+
+
+def test_older_presets_are_the_worlds_they_were():
+    # The shipped model's recipe regenerates its training worlds from preset and seed, so a generator change (the
+    # bays of `winding`) must leave the other presets as they were: the same graph, drawn from the same random
+    # stream. Fingerprints of the graphs as generated before the bays existed (node positions, widths, features).
+    import hashlib
+    from dataclasses import replace
+
+    from threedeg.sim.network import GrowthConfig, grow_network
+
+    expected = {"tunnel": "b47b89278f0bf330", "t-junction": "147e122dde462e2a"}
+    for name, digest in expected.items():
+        g = WORLD_PRESETS[name].make_graph(np.random.default_rng(np.random.SeedSequence([0, 1])))
+        feats = np.array([np.r_[a, b, w, h] for a, b, w, h in g.features]).reshape(-1)
+        raw = np.round(g.nodes, 4).tobytes() + np.round(g.width, 4).tobytes() + np.round(feats, 4).tobytes()
+        assert hashlib.sha256(raw).hexdigest()[:16] == digest, name
+    base = GrowthConfig(style=DriftStyle(niche_prob=0.0, chamber_prob=0.0), target_length_m=120.0)
+    with_bays = grow_network(replace(base, style=replace(base.style, passing_bay_prob=1.0)), np.random.default_rng(5))
+    assert grow_network(base, np.random.default_rng(5)).features == [] and len(with_bays.features) > 0
+
+
 def test_sequence_from_t_junction_world(tmp_path):
     out = simulate_sequence("t-junction", tmp_path / "seq", seed=3, lidar=FAST_LIDAR, spacing=2.0,
                             preview=tmp_path / "p.png")
@@ -215,6 +262,8 @@ def test_procedural_presets_have_their_topology():
             assert s["junctions"] >= 6 and s["width_m"][1] > 6.0
         elif name == "tunnel":
             assert s["junctions"] >= 2 and s["length_m"] >= 200
+        elif name == "winding":
+            assert s["junctions"] >= 1 and s["length_m"] >= 180 and len(g.features) >= 5
         else:
             assert s["junctions"] == 1
 

@@ -61,7 +61,7 @@ def main_callback(version: bool = typer.Option(False, "--version", callback=_ver
 @app.command()
 def simulate(
     world: str = typer.Argument(
-        ..., help="Built-in preset (tunnel, mine, corridor, tiny-tunnel, t-junction), a mesh file "
+        ..., help="Built-in preset (tunnel, mine, corridor, tiny-tunnel, t-junction, winding), a mesh file "
         "(.stl .obj .ply .dae), a point map (.pcd) or a folder of cave tiles."
     ),
     out: Path = typer.Option(..., "--out", help="Sequence folder to write."),

@@ -100,6 +100,11 @@ class DriftStyle:
     niche_prob: float = 0.04  # chance per 4 m step of a short niche off the wall
     rough_prob: float = 0.3  # chance that a drift has a rough cross-section instead of an arched one
     chamber_prob: float = 0.35  # chance that a junction is cut wider than its drifts
+    # Widenings away from junctions. Real drifts are cut wide at bends (turning room, overbreak past the corner)
+    # and have passing bays on straights; without them every wide place a network sees is a junction, and a
+    # classifier trained on it calls any bay a junction. 0 draws nothing, so presets without them are unchanged.
+    bend_bay_prob: float = 0.0  # chance that a turn is cut wider (a bay at the corner or a stub past it)
+    passing_bay_prob: float = 0.0  # chance per step of a passing bay on one side of a straight drift
 
 
 @dataclass(frozen=True)
@@ -153,6 +158,39 @@ class _Builder:
         h = heading + float(self.rng.uniform(-0.6, 0.6))
         d = np.array([np.cos(h), np.sin(h), 0.0]) * half_len
         self.features.append((p - d, p + d, w, section[1] + float(self.rng.uniform(0.0, 0.8))))
+
+    def maybe_bend_bay(self, corner: np.ndarray, heading_in: float, turn: float, section) -> None:
+        """A turn cut wider: a bay on the outside of the corner, or the drift driven on past it (a dead-end
+        stub the route does not enter). Neither is part of the route graph, so the labels stay 'turn'."""
+        if self.style.bend_bay_prob <= 0.0 or self.rng.random() >= self.style.bend_bay_prob:
+            return
+        w, h = section[0], section[1]
+        ahead = np.array([np.cos(heading_in), np.sin(heading_in), 0.0])
+        if self.rng.random() < 0.5:
+            # Overbreak: the incoming drift goes on 1–3 m past the far wall. Deeper, and a mesh world's skeleton
+            # would keep it as a branch (mesh_world.MeshWorldConfig.spur_m, 3 m) and label the corner a junction.
+            depth = float(self.rng.uniform(1.0, 3.0))
+            self.features.append((corner, corner + ahead * (0.5 * w + depth), w * float(self.rng.uniform(0.7, 1.0)),
+                                  h * float(self.rng.uniform(0.8, 1.0))))
+            return
+        # A bay on the outer side of the corner, 1–2 widths long along the incoming drift, before the corner.
+        outer = -np.sign(turn)
+        side = np.array([np.cos(heading_in + outer * np.pi / 2), np.sin(heading_in + outer * np.pi / 2), 0.0])
+        centre = corner + side * (w * float(self.rng.uniform(0.4, 0.8))) - ahead * (0.5 * w)
+        half = 0.5 * w * float(self.rng.uniform(1.0, 2.5))
+        self.features.append((centre - ahead * half, centre + ahead * half, w * float(self.rng.uniform(1.3, 2.0)),
+                              h + float(self.rng.uniform(0.0, 0.6))))
+
+    def maybe_passing_bay(self, a: np.ndarray, b: np.ndarray, heading: float, section) -> None:
+        """A passing bay: the drift widened on one side over 5–10 m of a straight."""
+        if self.style.passing_bay_prob <= 0.0 or self.rng.random() >= self.style.passing_bay_prob:
+            return
+        w = section[0]
+        side = self.rng.choice([-1.0, 1.0])
+        n = np.array([np.cos(heading + side * np.pi / 2), np.sin(heading + side * np.pi / 2), 0.0])
+        d = np.array([np.cos(heading), np.sin(heading), 0.0]) * (0.5 * float(self.rng.uniform(5.0, 10.0)))
+        c = 0.5 * (a + b) + n * (w * float(self.rng.uniform(0.3, 0.5)))
+        self.features.append((c - d, c + d, w * float(self.rng.uniform(1.0, 1.4)), section[1]))
 
     def maybe_niche(self, p: np.ndarray, heading: float, section) -> None:
         if self.rng.random() >= self.style.niche_prob:
@@ -245,6 +283,7 @@ def grow_network(config: GrowthConfig, rng: np.random.Generator) -> DriftGraph:
             nxt = b.node(p)
             b.edge(cur, nxt, section)
             b.maybe_niche(0.5 * (b.nodes[cur] + p), heading, section)
+            b.maybe_passing_bay(b.nodes[cur], p, heading, section)
             cur = nxt
             run += step
             total += step
@@ -257,8 +296,11 @@ def grow_network(config: GrowthConfig, rng: np.random.Generator) -> DriftGraph:
             continue
         if event == "turn":
             turn = np.radians(rng.uniform(50, 100)) * rng.choice([-1.0, 1.0])
+            heading_in = heading
             # A turn is cut over two nodes so that it is a bend, not a kink.
-            for frac in (0.5, 0.5):
+            for k, frac in enumerate((0.5, 0.5)):
+                if k == 1:  # the corner is the middle node of the bend
+                    b.maybe_bend_bay(b.nodes[cur], heading_in, turn, section)
                 heading += frac * turn
                 step = float(rng.uniform(*config.step_m))
                 p = b.nodes[cur] + np.array([np.cos(heading) * step, np.sin(heading) * step, 0.0])

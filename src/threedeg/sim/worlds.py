@@ -6,6 +6,8 @@ Presets (procedural, in the spirit of the 3DEG paper's three maps, plus tiny one
   corridor    a narrow (3–4 m) linear passage of ~150 m with bends and one turn
   tiny-tunnel ≈40 m drift with one branch (≈70 m of travel)
   t-junction  a straight drift with a perpendicular branch in the middle
+  winding     a drift network of many sharp bends cut wide (bays at corners, stubs past them), passing bays, T/Y
+              junctions: wide places that are not junctions, so a classifier learns the openings, not the width
 """
 
 from __future__ import annotations
@@ -58,6 +60,11 @@ _CORRIDOR_STYLE = DriftStyle(width_m=(3.0, 4.0), wall_height_m=(2.4, 3.0), arch_
 _TINY_STYLE = DriftStyle(width_m=(4.0, 6.0), wall_height_m=(2.8, 3.6), roughness_m=(0.1, 0.25),
                          niche_prob=0.12)
 
+_WINDING_STYLE = DriftStyle(width_m=(3.5, 6.0), wall_height_m=(2.8, 4.0), roughness_m=(0.1, 0.3), niche_prob=0.06,
+                            bend_bay_prob=0.7, passing_bay_prob=0.03)
+_WINDING_GROWTH = GrowthConfig(target_length_m=220.0, drift_length_m=(10.0, 25.0), style=_WINDING_STYLE,
+                               events=(("T", 0.22), ("X", 0.05), ("Y", 0.13), ("turn", 0.45), ("end", 0.15)))
+
 
 def _tunnel(rng):
     # Growth can be blocked early by its own drifts; keep the best of a few attempts (length and junctions).
@@ -68,6 +75,18 @@ def _tunnel(rng):
         if score > best_score:
             best, best_score = g, score
         if g.total_length >= 240.0 and len(g.junction_nodes()) >= 3:
+            break
+    return best
+
+
+def _winding(rng):
+    # As _tunnel: growth can block itself early; keep the longest of a few attempts.
+    best = None
+    for _ in range(6):
+        g = net.grow_network(_WINDING_GROWTH, rng)
+        if best is None or g.total_length > best.total_length:
+            best = g
+        if g.total_length >= 180.0:
             break
     return best
 
@@ -86,6 +105,8 @@ WORLD_PRESETS: dict[str, WorldPreset] = {
                                lambda rng: net.tiny_tunnel(rng, _TINY_STYLE), tiny=True),
     "t-junction": WorldPreset("a straight drift with a perpendicular branch; for tests",
                               lambda rng: net.t_junction(rng, _TINY_STYLE), tiny=True),
+    "winding": WorldPreset("many sharp bends cut wide (bays, stubs past corners), passing bays, T/Y junctions",
+                           _winding),
 }
 
 
