@@ -191,3 +191,20 @@ def test_refit_keeps_a_shipped_cards_why_block_first(world, model_dir, tmp_path)
     paragraphs = (tmp_path / "out" / "MODEL_CARD.md").read_text().split("\n\n")
     assert paragraphs[1].startswith("**Why this model ships**")
     assert paragraphs[2].startswith("**Classifier re-fitted on frozen q**") and paragraphs[3].startswith("| a | b |")
+
+
+def test_describe_with_no_return_copies_adds_holed_copies(world, model_dir):
+    # The classifier's data: q of every image, then of a copy with blocks of no return, same labels.
+    seq, _ = world
+    m = DescriptorModel.load(model_dir)
+    imgs = load_sequence_images(seq, m.spec)
+    plain = describe_sequences(m, [imgs])
+    both = describe_sequences(m, [imgs], no_return_copies=1)
+    n = len(plain.q)
+    assert len(both.q) == 2 * n
+    ns = len(imgs.scan_images)  # per kind (scans, then places): the originals first, then their holed copies
+    assert np.allclose(both.q[:ns], plain.q[:ns], atol=1e-6)
+    assert np.array_equal(both.labels[ns:2 * ns], both.labels[:ns])
+    assert np.all(both.is_scan[:2 * ns]) and not np.any(both.is_scan[2 * ns:])
+    moved = np.linalg.norm(both.q[ns:2 * ns] - both.q[:ns], axis=1)
+    assert np.median(moved) > 1e-3  # the holes change q: they reached the network

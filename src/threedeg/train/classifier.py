@@ -50,6 +50,9 @@ class ClassifierFitConfig:
     # Copies of each training image turned by a random yaw (a column roll, exact for this projection), for
     # variants whose q is not yaw-invariant (3deg); None: 0 for 3deg-eq (q exactly invariant), else 4.
     yaw_rolls: int | None = None
+    # Copies of each training image with blocks of no return (threedeg.train.augment), so that a hole in a scan
+    # does not read as an opening. 1 by the frozen-q experiment quoted there (2 copies: 0.880 against 0.884).
+    no_return_copies: int = 1
     seed: int = 0
     threads: int = 1
 
@@ -76,20 +79,26 @@ class LabelledQ:
         return self.select(self.is_scan)
 
 
-def describe_sequences(model, seqs: Sequence[SequenceImages], yaw_rolls: int = 0, seed: int = 0) -> LabelledQ:
+def describe_sequences(model, seqs: Sequence[SequenceImages], yaw_rolls: int = 0, seed: int = 0,
+                       no_return_copies: int = 0) -> LabelledQ:
     """q of every scan and map place of `seqs` through a runtime DescriptorModel (onnxruntime); with
-    `yaw_rolls`, also of that many copies of each image rolled by a random number of columns (random yaw)."""
+    `yaw_rolls`, also of that many copies of each image rolled by a random number of columns (random yaw); with
+    `no_return_copies`, of that many more with blocks of no return (rolled too when `yaw_rolls`)."""
+    from threedeg.train.augment import punch_no_return
+
     rng = np.random.default_rng(seed)
+    rolls, holed = max(0, int(yaw_rolls)), max(0, int(no_return_copies))
     qs, probs, labels, is_scan, seq_id = [], [], [], [], []
     for i, s in enumerate(seqs):
         for images, lab, scan in ((s.scan_images, s.scan_labels, True), (s.map_images, s.map_labels, False)):
             if len(images) == 0:
                 continue
-            for r in range(1 + max(0, int(yaw_rolls))):
-                if r:
+            for r in range(1 + rolls + holed):
+                if r and rolls:
                     shifts = rng.integers(0, images.shape[-1], len(images))
                     images = np.stack([np.roll(im, int(k), axis=-1) for im, k in zip(images, shifts)])
-                d = model.describe(images)
+                shown = np.stack([punch_no_return(im, rng) for im in images]) if r > rolls else images
+                d = model.describe(shown)
                 qs.append(d.q)
                 probs.append(d.class_probs)
                 labels.append(np.asarray(lab, np.int64))
@@ -227,7 +236,7 @@ def refit_classifier(model_dir: Path, train_dirs: Sequence[Path], out: Path, val
     t0 = time.perf_counter()
     rolls = cfg.yaw_rolls if cfg.yaw_rolls is not None else (0 if rt.variant == "3deg-eq" else 4)
     train_q = describe_sequences(rt, [load_sequence_images(d, rt.spec, cache_dir) for d in train_dirs], rolls,
-                                 cfg.seed)
+                                 cfg.seed, cfg.no_return_copies)
     val_q = (describe_sequences(rt, [load_sequence_images(d, rt.spec, cache_dir) for d in val_dirs]).scans()
              if val_dirs else None)
     if val_q is not None and not np.any(val_q.labels >= 0):

@@ -18,6 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from threedeg.geometry import invert, wrap_angle, yaw_of
+from threedeg.train.augment import punch_some
 from threedeg.train.data import SequenceImages
 
 
@@ -28,6 +29,8 @@ class SamplingConfig:
     hard_max_m: float = 6.0
     map_positive_prob: float = 0.8  # share of positives drawn from the map's submaps
     yaw_augment: bool = True
+    # Share of anchors (the query side) given blocks of no return (threedeg.train.augment); 0 draws nothing.
+    no_return_prob: float = 0.0
 
 
 @dataclass
@@ -114,7 +117,8 @@ class TripletPool:
         def roll(imgs, ks):
             return np.stack([np.roll(im, int(k), axis=1) for im, k in zip(imgs, ks)])
         delta = wrap_angle(rel + (ka - kp) * 2.0 * np.pi / self.cols)
-        return TripletBatch(roll(self.images[a_idx], ka), roll(self.images[p_idx], kp),
+        anchor = punch_some(roll(self.images[a_idx], ka), rng, cfg.no_return_prob)
+        return TripletBatch(anchor, roll(self.images[p_idx], kp),
                             roll(self.images[n_idx], kn), delta.astype(np.float32),
                             self.labels[a_idx], self.labels[p_idx], ka)
 
