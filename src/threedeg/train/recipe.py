@@ -11,8 +11,12 @@ epochs on 2 cores); `finetune` of that (5 stage-2 epochs at lr 1e-4); `finetune 
 --lr 3e-4 --triplets 4096 --seed 1` (10 more stage-1 epochs, 46 min on one thread; call it EQ_CONT); then, with
 the descriptor trained on CLASSIFIER_WORLDS too (`--with-classifier-worlds`), from EQ_CONT `finetune
 --epochs-stage2 5 --triplets 2048 --seed 2`, `finetune --epochs-stage2 5 --triplets 2048 --seed 3` and `finetune
---epochs 6 --epochs-stage2 4 --lr 3e-4 --triplets 4096 --seed 5` (41 min). Each finetune ends by re-fitting the
-classifier; the card says why it ships.
+--epochs 6 --epochs-stage2 4 --lr 3e-4 --triplets 4096 --seed 5` (41 min; shipped 13 Dec); then, with the four
+`winding` worlds added to CLASSIFIER_WORLDS, `finetune --epochs 4 --epochs-stage2 4 --lr 3e-4 --triplets 4096
+--seed 8 --with-classifier-worlds` (30 min) and `finetune --epochs-stage2 5 --triplets 2048 --seed 10
+--no-return-prob 0.5 --with-classifier-worlds` (9 min; anchors holed with blocks of no return, threedeg.train.augment).
+Each finetune ends by re-fitting the classifier (since 14 Dec with one holed copy of each image); the card says why
+it ships.
 The paper's networks for comparison: `train --variant 3deg --epochs 10 --epochs-stage2 3 --triplets 8192
 --oreos-out OREOS_DIR` (75 min on one thread; its yaw head needs the roll curriculum of threedeg.train.loop, on
 by default), then for 3deg `finetune --epochs-stage2 10 --triplets 2048 --seed 2 --with-classifier-worlds`
@@ -74,6 +78,14 @@ CLASSIFIER_WORLDS: list[tuple[str, str, int, float | None, str | None]] = [
     ("tiny-tunnel-2", "tiny-tunnel", 2, None, None),
     ("t-junction-2", "t-junction", 2, None, None),
     ("t-junction-3", "t-junction", 3, None, None),
+    # Bends cut wide and passing bays (the `winding` preset): wide places that are not junctions. Added with the
+    # no-return augmentation (threedeg.train.augment). Held-out macro recall of heads on frozen q (3 seeds): the model
+    # shipped on 13 Dec 0.849, with them in the head's data 0.844, with holed copies instead 0.862; a model fine-tuned
+    # with them (5 stage-2 epochs) 0.850, with holed copies too 0.884. The trained figures are in the model card.
+    ("winding-0", "winding", 0, None, None),
+    ("winding-1", "winding", 1, None, None),
+    ("winding-2", "winding", 2, None, None),
+    ("winding-3", "winding", 3, None, None),
 ]
 # Left out of the classifier's data, measured (added to the above, same benchmark): pittsburgh-0 (room and pillar,
 # 4-way junctions on a grid) lowered held-out macro recall 0.882 → 0.866, jinchuan (a scanned point map) → 0.859.
@@ -183,6 +195,8 @@ def main(argv=None):
     f.add_argument("--cls-weight", type=float, default=None, help="weight of the classifier loss in stage 2")
     f.add_argument("--threads", type=int, default=None)
     f.add_argument("--cache", type=Path, default=None, help="range-image cache shared between runs")
+    f.add_argument("--no-return-prob", type=float, default=None,
+                   help="share of anchors given blocks of no return (threedeg.train.augment; default SamplingConfig's)")
     f.add_argument("--with-classifier-worlds", action="store_true",
                    help="train the descriptor on CLASSIFIER_WORLDS too (default: TRAIN_WORLDS alone)")
     sh = sub.add_parser("ship", help="copy a trained model folder into the package as the default")
@@ -227,13 +241,17 @@ def main(argv=None):
                       hard_after=0.0, **({"threads": a.threads} if a.threads else {}),
                       **({"triplets_per_epoch": a.triplets} if a.triplets else {}),
                       **({"cls_weight": a.cls_weight} if a.cls_weight is not None else {}))
+        if a.no_return_prob is not None:
+            cfg = replace(cfg, sampling=replace(cfg.sampling, no_return_prob=a.no_return_prob))
         steps = ([f"{a.epochs} stage-1 epochs at lr {a.lr:g}"] if a.epochs else []) + \
             ([f"{a.epochs_stage2} stage-2 epochs at lr {a.lr_stage2:g}"] if a.epochs_stage2 else [])
         if a.with_classifier_worlds:
             train = classifier_train_dirs(a.data)
         run_training(train, a.out, variant, init=a.model, val=val, config=cfg, progress=False, cache_dir=a.cache,
                      seed=a.seed, note=f"Fine-tuned from {a.model}: {' then '.join(steps)} "
-                                       f"({cfg.triplets_per_epoch} triplets each, sampling seed {a.seed}).")
+                                       f"({cfg.triplets_per_epoch} triplets each, sampling seed {a.seed}"
+                                       + (f", anchors holed with blocks of no return at p {a.no_return_prob:g}"
+                                          if a.no_return_prob else "") + ").")
         refit_classifier(a.out, classifier_train_dirs(a.data), a.out, val, ClassifierFitConfig(), cache_dir=a.cache)
         return 0
 
