@@ -12,6 +12,8 @@ classifier macro recall, descriptor latency (one scan, 1 thread, the variants ta
 training time per epoch (of the model's last training run: a fine-tune's epochs, when it was fine-tuned).
 Queries are scored twice: as recorded by the simulator, and turned by a random yaw (seeded).
 With --refine, also the success rate after refinement (< 0.5 m, < 5°) through threedeg.relocalize.
+The blind worlds of the recipe (recipe.BLIND_WORLDS, when simulated into DATA) are scored apart at a random yaw:
+worlds nobody trained on or studied, a check on the held-out figures (--no-blind skips them).
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from threedeg.model.config import CLASSES
 from threedeg.model.metrics import classifier_recall, confusion, consensus_yaw_errors, recall_and_yaw, roll_queries
 from threedeg.model.runtime import DescriptorModel
 from threedeg.train.data import load_sequence_images
-from threedeg.train.recipe import VAL_WORLDS
+from threedeg.train.recipe import BLIND_WORLDS, VAL_WORLDS
 
 PAPER = {"yaw_mae_deg": "14.7–17.4", "classifier_recall": "0.89–0.92"}
 VARIANTS = ("oreos", "3deg", "3deg-eq")
@@ -68,8 +70,8 @@ def label_change_distance(positions: np.ndarray, labels: np.ndarray) -> np.ndarr
 
 def world_kinds(dirs) -> dict[str, str]:
     """Folder name → "mesh" (a real mine's surface) or "procedural" (threedeg.sim's presets), from meta.json."""
-    return {Path(d).name: "mesh" if json.loads((Path(d) / "meta.json").read_text()).get("world_kind") == "mesh"
-            else "procedural" for d in dirs}
+    return {Path(d).name: {"mesh": "mesh", "points": "point-map"}.get(
+        json.loads((Path(d) / "meta.json").read_text()).get("world_kind"), "procedural") for d in dirs}
 
 
 def evaluate_variant(model: DescriptorModel, seqs, rolled: bool, seed: int = 1234,
@@ -157,6 +159,7 @@ def main(argv=None) -> int:
     ap.add_argument("--refine", action="store_true")
     ap.add_argument("--refine-queries", type=int, default=30, help="queries per world for --refine")
     ap.add_argument("--worlds", nargs="*", default=None, help="only these held-out worlds (folder names)")
+    ap.add_argument("--no-blind", action="store_true", help="skip the blind worlds (recipe.BLIND_WORLDS)")
     ap.add_argument("--consensus-sigma", type=float, default=CONSENSUS_SIGMA_M,
                     help="σ (m) of the neighbour-consensus yaw of 3deg-eq (0: off; the engine's "
                          "RelocalizerConfig.yaw_consensus_sigma_m, off there by default)")
@@ -164,6 +167,7 @@ def main(argv=None) -> int:
     val_dirs = [a.data / n for n, _, _ in VAL_WORLDS if (a.data / n / "meta.json").exists()
                 and (a.worlds is None or n in a.worlds)]
     models = {v: DescriptorModel.load(a.models / v) for v in VARIANTS if (a.models / v / "config.json").exists()}
+    blind_dirs = [] if a.no_blind else [a.data / n for n, _, _ in BLIND_WORLDS if (a.data / n / "meta.json").exists()]
     kinds = world_kinds(val_dirs)
     if not models or not val_dirs:
         raise SystemExit(f"need model folders under {a.models} and validation worlds under {a.data}")
@@ -180,6 +184,9 @@ def main(argv=None) -> int:
              "size_mb": sum(p.stat().st_size for p in m.folder.iterdir() if p.is_file()) / 1e6,
              "epoch_seconds": float(np.mean([h["seconds"] for h in hist])) if hist else None,
              "epochs": len(hist)}
+        if blind_dirs:  # scored apart: not pooled with the held-out worlds
+            r["blind"] = evaluate_variant(m, [load_sequence_images(d, m.spec, cache) for d in blind_dirs], True,
+                                          consensus_sigma_m=a.consensus_sigma, kinds=world_kinds(blind_dirs))
         if a.refine:
             r["refine"] = refine_success(m.folder, val_dirs, a.refine_queries)
         results[v] = r
@@ -225,6 +232,19 @@ def main(argv=None) -> int:
                 r[c]["classifier_core_per_kind"][k], "{:.3f}")
         for d in val_dirs:
             row(f"  macro recall {d.name}", lambda r, c=cond, n=d.name: r[c]["classifier_per_world"][n], "{:.3f}")
+    if blind_dirs:
+        conf = next((results[v]["blind"]["classifier_confusion"] for v in names
+                     if "classifier_confusion" in results[v]["blind"]), [])
+        per_class = [sum(r) for r in conf]
+        print(f"-- blind worlds, random yaw ({results[names[0]]['blind']['queries']} queries; labelled "
+              f"{' / '.join(map(str, per_class))} straight / junction / turn; not pooled above): "
+              + ", ".join(d.name for d in blind_dirs))
+        for k in ("1", "25"):
+            row(f"recall@{k} (3 m)", lambda r, k=k: r["blind"]["recall_at_k"][k])
+        row("yaw MAE before refinement (°)", lambda r: r["blind"]["yaw_mae_deg"], "{:.2f}")
+        row("classifier macro recall", lambda r: r["blind"]["classifier_recall"], "{:.3f}")
+        for i, cls in enumerate(CLASSES):
+            row(f"  recall {cls}", lambda r, i=i: r["blind"]["classifier_recall_per_class"][i], "{:.3f}")
     print("-- cost")
     row("descriptor latency, 1 thread (ms)", lambda r: r["latency_ms"], "{:.2f}",
         f"load average {load[0]:.2f} → {load[1]:.2f}")

@@ -52,6 +52,12 @@ VAL_WORLDS: list[tuple[str, str, int]] = [
     ("val-tiny-tunnel-9", "tiny-tunnel", 9),
     ("val-gm-kum-0", str(SHARED / "mines/gm-kum/GM-KUM.stl"), 0),
 ]
+# Blind worlds: never trained on, and not looked at while choosing how to train (GM-KUM's misses were studied to
+# find the no-return augmentation, so it stopped being blind then). benchmarks/bench_learning.py scores them apart,
+# not pooled with VAL_WORLDS. Jinchuan is a scanned point map (a surface splatted from its points).
+BLIND_WORLDS: list[tuple[str, str, int]] = [
+    ("blind-jinchuan-0", str(SHARED / "mines/jinchuan/2025-04-21-11-04-46.pcd"), 0),
+]
 # Extra worlds for the classifier re-fit (threedeg.train.classifier) and, with `finetune --with-classifier-worlds`,
 # for the descriptor too (the shipped model's last steps), as (name, world, seed, scale, up axis):
 # worlds composed of the DARPA SubT cave tiles (real rock surfaces, junction/turn geometry; the tiles' scale and
@@ -207,7 +213,7 @@ def main(argv=None):
         ship(a.model, a.why.read_text())
         return 0
     if a.cmd == "data":
-        simulate_all(a.data, TRAIN_WORLDS + VAL_WORLDS + CLASSIFIER_WORLDS)
+        simulate_all(a.data, TRAIN_WORLDS + VAL_WORLDS + CLASSIFIER_WORLDS + BLIND_WORLDS)
         return 0
     from dataclasses import replace
 
