@@ -5,9 +5,11 @@ drift open beyond the sensor's range, a shaft, a wet or dark face, dust, a mast 
 simulation, the holes of a scanned mesh (the GM-KUM mine mesh has them at its bends: 82 % of its turn scans
 have more than 5 % of their columns without returns in four or more rows, against 0 % of the procedural
 worlds' scans). Our procedural worlds are closed, so without this augmentation the only no-return regions a
-network trains on are the gaps between cave tiles, most of them at junction tiles, and it learns "no return ⇒
-junction": on frozen q of a model trained on them, held-out classifier macro recall went 0.850 → 0.884 with
-one holed copy of each training image in the classifier's data (3 head seeds; GM-KUM 0.53 → 0.63).
+network trains on are the gaps between cave tiles, in worlds whose scans are mostly junctions, and the
+classifier called GM-KUM's holed bend a junction. On frozen q of a model trained on the `winding` worlds,
+held-out classifier macro recall went 0.850 → 0.884 with one holed copy of each training image in the
+classifier's data (3 head seeds; GM-KUM 0.53 → 0.63); training the descriptor with holed anchors too
+(SamplingConfig.no_return_prob 0.5) gave the shipped model (its card).
 """
 
 from __future__ import annotations
