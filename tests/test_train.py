@@ -208,10 +208,12 @@ def test_cmd_train_writes_a_loadable_model_and_resumes(world, tmp_path):
                       resume=True, progress=False, log=lambda s: None)
     assert [h["epoch"] for h in r2["history"]] == [1, 2, 3]
     assert json.loads((out / "config.json").read_text())["training"]["history"][-1]["epoch"] == 3
-    # Fine-tune from the written model folder.
-    r3 = run_training([world], tmp_path / "tuned", "3deg-eq", init=str(out), config=replace(cfg, epochs_stage2=0),
+    # Fine-tune from the written model folder, with holed anchors (threedeg.train.augment), as the shipped model.
+    holed = replace(cfg, epochs_stage2=0, sampling=replace(cfg.sampling, no_return_prob=0.5))
+    r3 = run_training([world], tmp_path / "tuned", "3deg-eq", init=str(out), config=holed,
                       progress=False, log=lambda s: None)
     assert len(r3["history"]) == 1 and DescriptorModel.load(tmp_path / "tuned").spec.shape == (16, COLS)
+    assert "'no_return_prob': 0.5" in (tmp_path / "tuned" / "MODEL_CARD.md").read_text()  # the card's settings
 
 
 def test_bad_input(tmp_path, world):
@@ -231,6 +233,8 @@ def test_bad_input(tmp_path, world):
         cmd_train([world], tmp_path / "m3", init=str(incomplete))
     with pytest.raises(InputError, match="variant"):
         cmd_train([world], tmp_path / "m4", variant="nope")
+    with pytest.raises(InputError, match="no-return-prob"):
+        cmd_train([world], tmp_path / "m5", no_return_prob=1.5)
 
 
 def test_cli_exit_code_2_for_bad_input(tmp_path):

@@ -92,10 +92,14 @@ def train(
     classifier_only: bool = typer.Option(False, "--classifier-only",
                                          help="Re-fit only the classifier of the --init model on its frozen q "
                                               "(seconds; descriptor unchanged)."),
+    no_return_prob: float = typer.Option(0.0, "--no-return-prob",
+                                         help="Share of training scans given blocks of no return (holes; the "
+                                              "shipped model's last fine-tune used 0.5)."),
 ):
     """Train the descriptor network (needs the 'train' extra: PyTorch)."""
     _call("threedeg.train.command", "cmd_train", dirs=dirs, out=out, variant=variant, init=init,
-          epochs=epochs, val=val, device=device, seed=seed, resume=resume, classifier_only=classifier_only)
+          epochs=epochs, val=val, device=device, seed=seed, resume=resume, classifier_only=classifier_only,
+          no_return_prob=no_return_prob)
 
 
 @app.command("build-db")

@@ -134,7 +134,7 @@ def run_training(dirs, out: Path, variant: str = "3deg", init=None, epochs=None,
 
 
 def cmd_train(dirs, out, variant="3deg", init=None, epochs=None, val=(), device="auto", seed=0,
-              resume=False, classifier_only=False) -> int:
+              resume=False, classifier_only=False, no_return_prob: float = 0.0) -> int:
     try:
         import torch  # noqa: F401
     except ImportError:
@@ -157,5 +157,11 @@ def cmd_train(dirs, out, variant="3deg", init=None, epochs=None, val=(), device=
         return 0
     if device not in ("auto", "cpu", "cuda") and not str(device).startswith("cuda:"):
         raise InputError(f"--device: use cpu, cuda or auto, not '{device}'")
-    run_training(dirs, Path(out), variant, init, epochs, list(val), device, seed, resume)
+    if not 0.0 <= float(no_return_prob) <= 1.0:
+        raise InputError(f"--no-return-prob: a share from 0 to 1, not {no_return_prob}")
+    config = None
+    if no_return_prob:
+        base = TrainConfig()
+        config = replace(base, sampling=replace(base.sampling, no_return_prob=float(no_return_prob)))
+    run_training(dirs, Path(out), variant, init, epochs, list(val), device, seed, resume, config=config)
     return 0
