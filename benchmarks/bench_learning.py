@@ -69,7 +69,8 @@ def label_change_distance(positions: np.ndarray, labels: np.ndarray) -> np.ndarr
 
 
 def world_kinds(dirs) -> dict[str, str]:
-    """Folder name → "mesh" (a real mine's surface) or "procedural" (threedeg.sim's presets), from meta.json."""
+    """Folder name → "mesh" (a real mine's surface), "point-map" (a scanned map, splatted) or "procedural"
+    (threedeg.sim's presets), from meta.json."""
     return {Path(d).name: {"mesh": "mesh", "points": "point-map"}.get(
         json.loads((Path(d) / "meta.json").read_text()).get("world_kind"), "procedural") for d in dirs}
 

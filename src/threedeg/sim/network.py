@@ -173,7 +173,7 @@ class _Builder:
             self.features.append((corner, corner + ahead * (0.5 * w + depth), w * float(self.rng.uniform(0.7, 1.0)),
                                   h * float(self.rng.uniform(0.8, 1.0))))
             return
-        # A bay on the outer side of the corner, 1–2 widths long along the incoming drift, before the corner.
+        # A bay on the outer side of the corner, 1–2.5 widths long along the incoming drift, before the corner.
         outer = -np.sign(turn)
         side = np.array([np.cos(heading_in + outer * np.pi / 2), np.sin(heading_in + outer * np.pi / 2), 0.0])
         centre = corner + side * (w * float(self.rng.uniform(0.4, 0.8))) - ahead * (0.5 * w)

@@ -52,9 +52,10 @@ VAL_WORLDS: list[tuple[str, str, int]] = [
     ("val-tiny-tunnel-9", "tiny-tunnel", 9),
     ("val-gm-kum-0", str(SHARED / "mines/gm-kum/GM-KUM.stl"), 0),
 ]
-# Blind worlds: never trained on, and not looked at while choosing how to train (GM-KUM's misses were studied to
-# find the no-return augmentation, so it stopped being blind then). benchmarks/bench_learning.py scores them apart,
-# not pooled with VAL_WORLDS. Jinchuan is a scanned point map (a surface splatted from its points).
+# Blind worlds: never trained on, and their misses not studied (GM-KUM's were, to find the no-return augmentation,
+# so it stopped being blind then). benchmarks/bench_learning.py scores them apart, not pooled with VAL_WORLDS.
+# Jinchuan is a scanned point map (a surface splatted from its points); an earlier experiment tried it as classifier
+# data and left it out (the comment below CLASSIFIER_WORLDS).
 BLIND_WORLDS: list[tuple[str, str, int]] = [
     ("blind-jinchuan-0", str(SHARED / "mines/jinchuan/2025-04-21-11-04-46.pcd"), 0),
 ]
