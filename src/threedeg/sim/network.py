@@ -121,6 +121,11 @@ class GrowthConfig:
     style: DriftStyle = DriftStyle()
 
 
+def _floor_direction(heading: float) -> np.ndarray:
+    """Unit vector in the floor plane at `heading` (radians from x)."""
+    return np.array([np.cos(heading), np.sin(heading), 0.0])
+
+
 class _Builder:
     def __init__(self, rng: np.random.Generator, style: DriftStyle):
         self.rng = rng
@@ -156,7 +161,7 @@ class _Builder:
         w = section[0] * float(self.rng.uniform(1.3, 1.8))
         half_len = 0.5 * section[0] * float(self.rng.uniform(0.6, 1.2))
         h = heading + float(self.rng.uniform(-0.6, 0.6))
-        d = np.array([np.cos(h), np.sin(h), 0.0]) * half_len
+        d = _floor_direction(h) * half_len
         self.features.append((p - d, p + d, w, section[1] + float(self.rng.uniform(0.0, 0.8))))
 
     def maybe_bend_bay(self, corner: np.ndarray, heading_in: float, turn: float, section) -> None:
@@ -165,7 +170,7 @@ class _Builder:
         if self.style.bend_bay_prob <= 0.0 or self.rng.random() >= self.style.bend_bay_prob:
             return
         w, h = section[0], section[1]
-        ahead = np.array([np.cos(heading_in), np.sin(heading_in), 0.0])
+        ahead = _floor_direction(heading_in)
         if self.rng.random() < 0.5:
             # Overbreak: the incoming drift goes on 1–3 m past the far wall. Deeper, and a mesh world's skeleton
             # would keep it as a branch (mesh_world.MeshWorldConfig.spur_m, 3 m) and label the corner a junction.
@@ -175,7 +180,7 @@ class _Builder:
             return
         # A bay on the outer side of the corner, 1–2.5 widths long along the incoming drift, before the corner.
         outer = -np.sign(turn)
-        side = np.array([np.cos(heading_in + outer * np.pi / 2), np.sin(heading_in + outer * np.pi / 2), 0.0])
+        side = _floor_direction(heading_in + outer * np.pi / 2)
         centre = corner + side * (w * float(self.rng.uniform(0.4, 0.8))) - ahead * (0.5 * w)
         half = 0.5 * w * float(self.rng.uniform(1.0, 2.5))
         self.features.append((centre - ahead * half, centre + ahead * half, w * float(self.rng.uniform(1.3, 2.0)),
@@ -187,8 +192,8 @@ class _Builder:
             return
         w = section[0]
         side = self.rng.choice([-1.0, 1.0])
-        n = np.array([np.cos(heading + side * np.pi / 2), np.sin(heading + side * np.pi / 2), 0.0])
-        d = np.array([np.cos(heading), np.sin(heading), 0.0]) * (0.5 * float(self.rng.uniform(5.0, 10.0)))
+        n = _floor_direction(heading + side * np.pi / 2)
+        d = _floor_direction(heading) * (0.5 * float(self.rng.uniform(5.0, 10.0)))
         c = 0.5 * (a + b) + n * (w * float(self.rng.uniform(0.3, 0.5)))
         self.features.append((c - d, c + d, w * float(self.rng.uniform(1.0, 1.4)), section[1]))
 
@@ -196,7 +201,7 @@ class _Builder:
         if self.rng.random() >= self.style.niche_prob:
             return
         side = self.rng.choice([-1.0, 1.0])
-        n = np.array([np.cos(heading + side * np.pi / 2), np.sin(heading + side * np.pi / 2), 0.0])
+        n = _floor_direction(heading + side * np.pi / 2)
         w = section[0]
         depth = float(self.rng.uniform(1.5, 3.5))
         a = p + n * (0.3 * w)

@@ -66,29 +66,29 @@ _WINDING_GROWTH = GrowthConfig(target_length_m=220.0, drift_length_m=(10.0, 25.0
                                events=(("T", 0.22), ("X", 0.05), ("Y", 0.13), ("turn", 0.45), ("end", 0.15)))
 
 
-def _tunnel(rng):
-    # Growth can be blocked early by its own drifts; keep the best of a few attempts (length and junctions).
-    best, best_score = None, -1.0
-    for _ in range(8):
-        g = net.grow_network(GrowthConfig(target_length_m=280.0, style=_TUNNEL_STYLE), rng)
-        score = min(g.total_length, 280.0) + 40.0 * min(len(g.junction_nodes()), 4)
-        if score > best_score:
-            best, best_score = g, score
-        if g.total_length >= 240.0 and len(g.junction_nodes()) >= 3:
+def _best_growth(config: GrowthConfig, rng, attempts: int, score, good_enough) -> DriftGraph:
+    """Growth can be blocked early by its own drifts: the best-scoring of up to `attempts` networks, stopping at
+    the first that is good enough."""
+    best, best_score = None, -np.inf
+    for _ in range(attempts):
+        g = net.grow_network(config, rng)
+        g_score = score(g)
+        if g_score > best_score:
+            best, best_score = g, g_score
+        if good_enough(g):
             break
     return best
+
+
+def _tunnel(rng):
+    # Length and junctions both count.
+    return _best_growth(GrowthConfig(target_length_m=280.0, style=_TUNNEL_STYLE), rng, 8,
+                        lambda g: min(g.total_length, 280.0) + 40.0 * min(len(g.junction_nodes()), 4),
+                        lambda g: g.total_length >= 240.0 and len(g.junction_nodes()) >= 3)
 
 
 def _winding(rng):
-    # As _tunnel: growth can block itself early; keep the longest of a few attempts.
-    best = None
-    for _ in range(6):
-        g = net.grow_network(_WINDING_GROWTH, rng)
-        if best is None or g.total_length > best.total_length:
-            best = g
-        if g.total_length >= 180.0:
-            break
-    return best
+    return _best_growth(_WINDING_GROWTH, rng, 6, lambda g: g.total_length, lambda g: g.total_length >= 180.0)
 
 
 WORLD_PRESETS: dict[str, WorldPreset] = {
