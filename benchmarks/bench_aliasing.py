@@ -17,7 +17,7 @@ of identical pillars and 4-way junctions: aliasing); ``straight`` — a generate
 
 For every accepted pose it also measures three verification signals, computed here with the engine's own map
 and registration; the engine now gates on fitness and λ_min (threedeg.refine.verify) and runs its own rival
-search (RelocalizerConfig.rival_*), and these re-scorings show how much margin each signal leaves:
+search (the `rivals` settings group), and these re-scorings show how much margin each signal leaves:
 
     inlier fitness / rmse      what the engine accepts on (threedeg.refine.verify)
     degeneracy λ_min           smallest eigenvalue of the point-to-plane Hessian's translation block
@@ -105,7 +105,8 @@ def ambiguity(reloc, obs, res, top_k: int, others: int = 5) -> float:
     rival = 0.0
     for rank in range(min(others, len(idx))):
         for h in (yaws[rank], yaws[rank] + np.pi):
-            out = refine(reloc.prepared, scan, db.poses[idx[rank]] @ yaw_pose(h), float(dist[rank]), cfg)
+            out = refine(reloc.prepared, scan, db.poses[idx[rank]] @ yaw_pose(h), float(dist[rank]), cfg,
+                         verification=reloc.verification, min_fitness=reloc.min_fitness)
             if not out.verification.accepted:
                 continue
             dt, dr = relative_pose_error(out.pose, res.pose)
@@ -135,7 +136,7 @@ def run_world(world: str, work: Path, queries: int, top_k: int, seed: int) -> tu
             dt, dr = relative_pose_error(res.pose, seq.scan_poses.poses[i])
             scan = prepare_scan(obs.points, reloc.refine_config)
             moved = scan.points @ res.pose[:3, :3].T + res.pose[:3, 3]
-            lam, axis = hessian_lambda_min(reloc.prepared, moved, reloc.refine_config.inlier_m)
+            lam, axis = hessian_lambda_min(reloc.prepared, moved, reloc.verification.inlier_m)
             row.update(err_m=round(dt, 3), err_deg=round(dr, 2), correct=bool(dt <= OK_M and dr <= OK_DEG),
                        fitness=round(res.fitness, 4), rmse=round(res.rmse, 4), lambda_min=round(lam, 5),
                        weak_axis=axis, ambiguity=round(ambiguity(reloc, obs, res, top_k), 4))

@@ -52,13 +52,14 @@ def phase_locate(seq_dir: Path, db_dir: Path, threads: int, top_k: int, refiner:
     from threedeg.database import PlaceDatabase
     from threedeg.io.sequence import Sequence
     from threedeg.refine import relative_pose_error
-    from threedeg.relocalize import Relocalizer, RelocalizerConfig
+    from threedeg.config import Settings
+    from threedeg.relocalize import Relocalizer
 
     seq = Sequence.open(seq_dir, need_poses=True)
     t = time.perf_counter()
     db = PlaceDatabase.load(db_dir)
     db.model.set_threads(threads)
-    reloc = Relocalizer(db, RelocalizerConfig(threads=threads, refiner=refiner))
+    reloc = Relocalizer(db, Settings().replace(search={"refiner": refiner}, registration={"num_threads": threads}))
     load_s = time.perf_counter() - t
     n = len(seq) if limit <= 0 else min(limit, len(seq))
     scans = [seq.scan(i).xyz for i in range(n)]  # read before timing: latency is the engine's, not the disk's
@@ -115,6 +116,7 @@ def phase_seeded(seq_dir: Path, db_dir: Path, limit: int) -> dict:
     db = PlaceDatabase.load(db_dir)
     reloc = Relocalizer(db)
     cfg, prepared = reloc.refine_config, reloc.prepared
+    gate = reloc.verification
     rng = np.random.default_rng(0)
     n = len(seq) if limit <= 0 else min(limit, len(seq))
     rows = {"engine": [], "paper": []}
@@ -129,11 +131,11 @@ def phase_seeded(seq_dir: Path, db_dir: Path, limit: int) -> dict:
             t, c = time.perf_counter(), time.process_time()
             scan = prepare_scan(points, cfg)
             if name == "engine":
-                out = refine(prepared, scan, T0, 0.2, cfg)
+                out = refine(prepared, scan, T0, 0.2, cfg, verification=gate, min_fitness=reloc.min_fitness)
                 pose, ok = out.pose, out.verification.accepted
             else:
                 pose = refine_paper(db.map_points, points, T0, db.poses[j][:3, 3], PaperRefineConfig())
-                ok = verify(prepared, scan, pose, cfg).accepted
+                ok = verify(prepared, scan, pose, gate, reloc.min_fitness).accepted
             wall, cpu = 1000 * (time.perf_counter() - t), 1000 * (time.process_time() - c)
             dt, dr = relative_pose_error(pose, truth)
             rows[name].append((wall, cpu, ok and dt < SUCCESS_M and dr < SUCCESS_DEG, dt))

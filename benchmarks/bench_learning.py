@@ -2,12 +2,12 @@
 
     python benchmarks/bench_learning.py --data DATA --models MODELS [--json OUT.json] [--refine]
 
-DATA holds the sequence folders of threedeg.train.recipe (`python -m threedeg.train.recipe data DATA`);
+DATA holds the sequence folders of the recipe (`python benchmarks/recipe.py data DATA`);
 MODELS holds one model folder per variant (MODELS/oreos, MODELS/3deg, MODELS/3deg-eq, trained with
-`python -m threedeg.train.recipe train DATA MODELS/<variant> --variant <variant>`; oreos is 3deg's stage 1).
+`python benchmarks/recipe.py train DATA MODELS/<variant> --variant <variant>`; oreos is 3deg's stage 1).
 Every figure comes from the exported ONNX models through threedeg.model.runtime (what the engine runs):
 recall@1/5/25 (3 m), yaw MAE/STD before refinement (on the true nearest place; and on top-1 hits; for 3deg-eq
-also with the neighbouring places' consensus — the engine's RelocalizerConfig.yaw_consensus_sigma_m),
+also with the neighbouring places' consensus — the engine's search.yaw_consensus_sigma_m),
 classifier macro recall, descriptor latency (one scan, 1 thread, the variants taking turns), model size and
 training time per epoch (of the model's last training run: a fine-tune's epochs, when it was fine-tuned).
 Queries are scored twice: as recorded by the simulator, and turned by a random yaw (seeded).
@@ -25,12 +25,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+from recipe import BLIND_WORLDS, VAL_WORLDS
 
 from threedeg.model.config import CLASSES
 from threedeg.model.metrics import classifier_recall, confusion, consensus_yaw_errors, recall_and_yaw, roll_queries
 from threedeg.model.runtime import DescriptorModel
 from threedeg.train.data import load_sequence_images
-from threedeg.train.recipe import BLIND_WORLDS, VAL_WORLDS
 
 PAPER = {"yaw_mae_deg": "14.7–17.4", "classifier_recall": "0.89–0.92"}
 VARIANTS = ("oreos", "3deg", "3deg-eq")
@@ -163,7 +163,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-blind", action="store_true", help="skip the blind worlds (recipe.BLIND_WORLDS)")
     ap.add_argument("--consensus-sigma", type=float, default=CONSENSUS_SIGMA_M,
                     help="σ (m) of the neighbour-consensus yaw of 3deg-eq (0: off; the engine's "
-                         "RelocalizerConfig.yaw_consensus_sigma_m, off there by default)")
+                         "search.yaw_consensus_sigma_m, off there by default)")
     a = ap.parse_args(argv)
     val_dirs = [a.data / n for n, _, _ in VAL_WORLDS if (a.data / n / "meta.json").exists()
                 and (a.worlds is None or n in a.worlds)]

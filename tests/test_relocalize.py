@@ -111,13 +111,14 @@ def test_turned_and_moved_scan_is_located(sim_world):
 
 
 def test_neighbour_consensus_yaw_locates_and_seeds_within_a_few_degrees(sim_world):
-    """With the consensus yaw on (RelocalizerConfig.yaw_consensus_sigma_m), the candidates' yaw before refinement
+    """With the consensus yaw on (search.yaw_consensus_sigma_m), the candidates' yaw before refinement
     at the true place is within 5° of the truth and the scan is located as without it."""
     from threedeg.geometry import invert, wrap_angle, yaw_of
-    from threedeg.relocalize import Relocalizer, RelocalizerConfig
+    from threedeg.config import Settings
+    from threedeg.relocalize import Relocalizer
 
     _, _, db, caster = sim_world
-    reloc = Relocalizer(db, RelocalizerConfig(yaw_consensus_sigma_m=2.0))
+    reloc = Relocalizer(db, Settings().replace(search={"yaw_consensus_sigma_m": 2.0}))
     assert reloc._neighbours is not None
     rng = np.random.default_rng(8)
     checked = 0
@@ -158,10 +159,11 @@ def test_scan_from_outside_the_map_is_not_localized(sim_world, tmp_path, capsys)
     assert len(out["candidates"]) == 10
     # A scan nothing explains costs a bounded number of registrations, however many seeds the pool holds.
     from threedeg.database import PlaceDatabase
-    from threedeg.relocalize import Relocalizer, RelocalizerConfig
+    from threedeg.config import SearchConfig
+    from threedeg.relocalize import Relocalizer
 
     res = Relocalizer(PlaceDatabase.load(root / "db")).locate(scan.xyz, top_k=10)
-    assert not res.success and 0 < res.attempts <= RelocalizerConfig().max_attempts
+    assert not res.success and 0 < res.attempts <= SearchConfig().max_attempts
 
 
 def test_locate_json_matches_the_contract(sim_world, tmp_path, capsys):
@@ -176,8 +178,10 @@ def test_locate_json_matches_the_contract(sim_world, tmp_path, capsys):
     code = cmd_locate(tmp_path / "scan.pcd", root / "db", top_k=5, json_out=True)
     out = json.loads(capsys.readouterr().out)
     assert code == 0
-    assert set(out) == {"success", "pose", "translation", "quaternion_xyzw", "yaw_deg", "place", "fitness",
-                        "rmse", "candidates", "classes", "timing_ms"}
+    contract = {"success", "pose", "translation", "quaternion_xyzw", "yaw_deg", "place", "fitness", "rmse",
+                "candidates", "classes", "timing_ms"}
+    assert contract <= set(out) and set(out) - contract <= {"reason", "confidence", "margin"}
+    assert out["reason"] is None
     pose = np.array(out["pose"])
     assert pose.shape == (4, 4) and np.allclose(pose[3], [0, 0, 0, 1])
     assert np.linalg.norm(pose[:3, 3] - truth[:3, 3]) < 0.2
@@ -305,7 +309,8 @@ def twin_tunnels():
 
 
 def test_a_scan_that_fits_two_places_is_ambiguous(twin_tunnels):
-    from threedeg.relocalize import Relocalizer, RelocalizerConfig, format_result
+    from threedeg.config import Settings
+    from threedeg.relocalize import Relocalizer, format_result
 
     single, twin, sensor = twin_tunnels
     for x, yaw in ((30.0, 0.4), (35.0, -2.0), (20.0, 1.0)):
@@ -315,7 +320,7 @@ def test_a_scan_that_fits_two_places_is_ambiguous(twin_tunnels):
         assert not res.success and res.reason == "ambiguous", format_result(res)
         assert res.pose is None and res.rival_pose is not None and "ambiguous" in format_result(res)
         # without the rival search the engine answers with one of the two copies, 0 or 300 m off
-        blind = Relocalizer(twin, RelocalizerConfig(rival_attempts=0)).locate(scan, top_k=10)
+        blind = Relocalizer(twin, Settings().replace(rivals={"attempts": 0})).locate(scan, top_k=10)
         assert blind.success
         dt, _ = relative_pose_error(blind.pose, truth)
         assert min(dt, abs(dt - 300.0)) < 0.1, dt
@@ -329,20 +334,22 @@ def test_a_scan_that_fits_two_places_is_ambiguous(twin_tunnels):
 def test_a_rejected_pose_that_fits_as_well_makes_the_answer_ambiguous():
     """The gate (min_fitness) is about quality; the ambiguity test compares fits: a far pose rejected at
     0.917 against an accepted 0.953 is a rival (the straight-corridor false accept of bench_aliasing.py)."""
+    from threedeg.config import RivalConfig
     from threedeg.refine import RefineOutcome, Verification
-    from threedeg.relocalize import RelocalizerConfig, _Search
+    from threedeg.relocalize import Attempt, Hypothesis, Trail, decide
 
-    cfg = RelocalizerConfig()
-    accepted = RefineOutcome(yaw_pose(np.pi, (286.0, 0.0, 0.0)), True, Verification(0.953, 0.02, True), 9)
-    near_miss = RefineOutcome(yaw_pose(0.0, (14.0, 0.0, 0.0)), True,
-                              Verification(0.917, 0.02, False, reason="low-fitness"), 9)
-    poor = RefineOutcome(yaw_pose(0.0, (150.0, 0.0, 0.0)), True, Verification(0.85, 0.03, False, reason="low-fitness"),
-                         9)
-    search = _Search()
-    search.verified.append((142, accepted, 0.119))
-    search.reject("low-fitness", poor.verification, poor)
-    best, rival = search.decide(cfg)
-    assert best[1] is accepted and rival is None  # 0.85 < 0.95 × 0.953: not a rival
-    search.reject("low-fitness", near_miss.verification, near_miss)
-    best, rival = search.decide(cfg)
-    assert best[1] is accepted and rival is not None and rival[1] is near_miss
+    def attempt(pose, verification, accepted):
+        h = Hypothesis(row=0, rank=0, distance=0.119, seed=pose, prescore=0.9, priority=0.9)
+        return Attempt(h, RefineOutcome(pose, True, verification, 9), accepted)
+
+    cfg = RivalConfig()
+    accepted = attempt(yaw_pose(np.pi, (286.0, 0.0, 0.0)), Verification(0.953, 0.02, True), True)
+    near_miss = attempt(yaw_pose(0.0, (14.0, 0.0, 0.0)), Verification(0.917, 0.02, False, reason="low-fitness"),
+                        False)
+    poor = attempt(yaw_pose(0.0, (150.0, 0.0, 0.0)), Verification(0.85, 0.03, False, reason="low-fitness"), False)
+    trail = Trail(attempts=[accepted, poor])
+    decision = decide(trail, cfg)
+    assert decision.accepted is accepted and decision.rival is None  # 0.85 < 0.95 × 0.953: not a rival
+    trail.attempts.append(near_miss)
+    decision = decide(trail, cfg)
+    assert decision.accepted is accepted and decision.rival is near_miss and decision.reason == "ambiguous"

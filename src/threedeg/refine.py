@@ -56,35 +56,39 @@ class RefineConfig:
         RegistrationStage(0.5, "GICP", 5),
     ))
     vgicp_resolutions_m: tuple[float, ...] = (1.0, 1.5, 2.0)  # voxel maps prepared once
-    # Verification, on the final pose: a scan point is an inlier when its nearest map point lies within
-    # inlier_m (the map is thinned to map_voxel_m, so a true surface point lies within about a voxel) and
-    # it lies within plane_m of that point's tangent plane (the surface itself, not just the voxel).
-    inlier_m: float = 0.6
-    plane_m: float = 0.15
-    # Fraction of scan points that are inliers. Measured (benchmarks/bench_aliasing.py, docs/robustness.md):
-    # correct poses in the room-and-pillar mine had fitness ≥ 0.946, the wrong ones (a neighbouring, almost
-    # identical junction) ≤ 0.88; 0.7 let 4 % of the mine's queries through with a wrong pose.
-    min_fitness: float = 0.93
-    max_rmse_m: float = 0.05  # RMS point-to-plane distance of the inliers
-    # Degeneracy: the smallest eigenvalue of H_t = (1/N) Σ n nᵀ over the inliers' map normals, the
-    # translation block of the point-to-plane Hessian (Gelfand et al., "Geometrically stable sampling for
-    # the ICP algorithm", 3DIM 2003; Zhang et al., "On degeneracy of optimization-based state estimation
-    # problems", ICRA 2016). Unit normals make its trace 1, so λ_min ≤ 1/3; ≈ 0 along a direction no
-    # surface constrains (the axis of a featureless straight corridor), where the registration slides
-    # and any position along the axis fits. Measured: correct mine poses ≥ 0.081, straight-corridor
-    # poses ≤ 0.021 (bench_aliasing.py).
-    min_lambda: float = 0.05
-    min_scan_points: int = 100
     # After each stage: give up on the hypothesis when fewer of the scan's points than this found a
     # correspondence (measured after VGICP: wrong seeds 0.14–0.55, right ones ≥ 0.95).
     min_stage_inliers: float = 0.6
     # One thread: a query's registrations are small (a few thousand points), and OpenMP threads that wait at
     # barriers on a shared 2-core CPU made a query 35× slower in wall time (measured under load 10–15).
     num_threads: int = 1
+    probe_points: int = 300  # scan points of the early fitness test before the fine stage
 
     def coarse_threshold(self, descriptor_distance: float) -> float:
         lo, hi = self.coarse_range_m
         return float(np.clip(self.coarse_base_m + self.coarse_slope_m * descriptor_distance, lo, hi))
+
+
+@dataclass(frozen=True)
+class VerificationConfig:
+    """The accept/reject test of a registered pose (``verify``); why each default: docs/tuning.md."""
+
+    inlier_m: float = 0.6  # an inlier's nearest map point lies within this (about a map voxel)
+    plane_m: float = 0.15  # …and the point lies within this of that point's tangent plane
+    # Inlier fraction a pose needs. None: the database's calibrated gate (build-db measures it), else this.
+    min_fitness: float | None = None
+    fallback_min_fitness: float = 0.93  # the gate of a database that carries no calibration
+    max_rmse_m: float = 0.05  # RMS point-to-plane distance of the inliers
+    # λ_min of (1/N) Σ n nᵀ over the inliers' map normals (Gelfand et al. 3DIM 2003; Zhang et al. ICRA 2016):
+    # ≈ 0 along a direction no surface constrains, e.g. the axis of a featureless corridor.
+    min_lambda: float = 0.05
+    min_scan_points: int = 100
+
+    def gate(self, calibrated: float | None) -> float:
+        """The fitness gate in force: this config's, else the database's calibrated one, else the fallback."""
+        if self.min_fitness is not None:
+            return float(self.min_fitness)
+        return float(calibrated) if calibrated is not None else float(self.fallback_min_fitness)
 
 
 @dataclass(frozen=True)
@@ -338,10 +342,12 @@ class RefineOutcome:
 
 
 def verify(prepared: PreparedMap, scan: PreparedScan, pose: np.ndarray,
-           config: RefineConfig = RefineConfig()) -> Verification:
+           config: VerificationConfig = VerificationConfig(), min_fitness: float | None = None) -> Verification:
     """The accept/reject test of a pose: enough of the scan lies on the map's surfaces (inlier fraction),
     closely (point-to-plane RMS), and those surfaces constrain the translation in every direction
-    (λ_min of the inliers' normal matrix): a featureless corridor fits anywhere along its axis."""
+    (λ_min of the inliers' normal matrix): a featureless corridor fits anywhere along its axis.
+    ``min_fitness``: the gate in force (a database's calibrated one); None: ``config.gate(None)``."""
+    gate = config.gate(None) if min_fitness is None else float(min_fitness)
     pts = scan.points
     if len(pts) < config.min_scan_points:
         return Verification(0.0, float("inf"), False, reason="too-few-points")
@@ -350,7 +356,7 @@ def verify(prepared: PreparedMap, scan: PreparedScan, pose: np.ndarray,
     rmse = float(np.sqrt(np.mean(plane[inl] ** 2))) if inl.any() else float("inf")
     lam, axis = degeneracy(prepared.normals_of(idx[inl]))
     axis = tuple(round(float(x), 4) for x in axis * (1 if axis[np.argmax(np.abs(axis))] >= 0 else -1))
-    if fitness < config.min_fitness:
+    if fitness < gate:
         reason = "low-fitness"
     elif rmse > config.max_rmse_m:
         reason = "high-rmse"
@@ -361,7 +367,7 @@ def verify(prepared: PreparedMap, scan: PreparedScan, pose: np.ndarray,
     return Verification(fitness, rmse, not reason, lam, axis, reason)
 
 
-def _inliers(prepared: PreparedMap, points: np.ndarray, pose: np.ndarray, config: RefineConfig):
+def _inliers(prepared: PreparedMap, points: np.ndarray, pose: np.ndarray, config: VerificationConfig):
     """(point-to-plane distance, nearest map point index, inlier mask) of sensor-frame ``points`` at ``pose``:
     an inlier's nearest map point lies within inlier_m and it lies within plane_m of that point's plane."""
     moved = points @ pose[:3, :3].T + pose[:3, 3]
@@ -377,17 +383,20 @@ def probe_points(points: np.ndarray, n: int) -> np.ndarray:
 
 
 def probe_fitness(prepared: PreparedMap, probe: np.ndarray, pose: np.ndarray,
-                  config: RefineConfig = RefineConfig()) -> float:
+                  config: VerificationConfig = VerificationConfig()) -> float:
     """``verify``'s inlier fraction on a few points only (a few hundred: ~0.2 ms)."""
     return float(np.mean(_inliers(prepared, probe, pose, config)[2]))
 
 
 def refine(prepared: PreparedMap, scan: PreparedScan, T0: np.ndarray, descriptor_distance: float = 0.0,
-           config: RefineConfig = RefineConfig(), give_up_below: float = 0.0) -> RefineOutcome:
+           config: RefineConfig = RefineConfig(), give_up_below: float = 0.0,
+           verification: VerificationConfig = VerificationConfig(), min_fitness: float | None = None
+           ) -> RefineOutcome:
     """Register ``scan`` (sensor frame) to the map from ``T0`` (T_map_sensor) through the coarse-to-fine
     stages, then verify the final pose.
 
-    ``give_up_below`` > 0: before the first GICP stage, measure the fitness on 300 of the scan's points and
+    ``give_up_below`` > 0: before the first GICP stage, measure the fitness on a few of the scan's points
+    (``config.probe_points``) and
     stop (rejected as "low-fitness", with that fitness) when it is below this: a caller that needs a pose
     only if it fits nearly as well as one it already has skips the fine stage and the full verification
     for the seeds that clearly do not."""
@@ -398,7 +407,7 @@ def refine(prepared: PreparedMap, scan: PreparedScan, T0: np.ndarray, descriptor
         dist = stage.max_correspondence_m or config.coarse_threshold(descriptor_distance)
         source = scan.cloud
         if give_up_below > 0 and stage.registration_type.upper() != "VGICP":
-            early = probe_fitness(prepared, scan.probe(300), T, config)
+            early = probe_fitness(prepared, scan.probe(config.probe_points), T, verification)
             if early < give_up_below:
                 return RefineOutcome(T, False, Verification(early, float("inf"), False, reason="low-fitness"),
                                      iterations)
@@ -418,7 +427,7 @@ def refine(prepared: PreparedMap, scan: PreparedScan, T0: np.ndarray, descriptor
             break
         converged = bool(res.converged)
         iterations += int(res.iterations)
-    return RefineOutcome(T, converged, verify(prepared, scan, T, config), iterations)
+    return RefineOutcome(T, converged, verify(prepared, scan, T, verification, min_fitness), iterations)
 
 
 def crop_map(points: np.ndarray, centre: np.ndarray, radius_m: float) -> np.ndarray:

@@ -1,29 +1,31 @@
-"""Re-localization: scan → descriptor → top-k places → yaw → T0 → registration → verified pose (DESIGN.md §1).
+"""Re-localization: scan → descriptor → ranked hypotheses → registration → verified pose (docs/design.md,
+"The pipeline").
 
-For each retrieved place i (nearest in q first) the yaw head gives δθ with T_place_query ≈ R_z(δθ) (3deg-eq:
-the correlation peak; optionally with the place's trajectory neighbours' correlations summed in,
-yaw_consensus_sigma_m), so the seed is T0 = T_map_place_i @ R_z(δθ). Registration (threedeg.refine) moves the
-scan from T0 onto the map; the verification (inlier fraction and point-to-plane residual) accepts or rejects
-it, and a rejected candidate passes the turn to the next one. A corridor looks alike from both ends, so every
-candidate also brings the yaw + 180° hypothesis (and the model's second yaw peak, when it gives one). The seeds of the
-`candidate_pool` places nearest in q (the top-k and beyond) are pre-scored together at their seed — how
-much of the scan lands near the map, one grid lookup per point (refine.NearMapGrid) — and registered best
-first, by pre-score less a penalty for descriptor distance, a few at most: a weak descriptor then costs a
-registration or two rather than the answer, and a scan no seed explains costs a bounded time. Each
-seed's height is corrected by the difference between the scan's and the place's height above the floor
-(a drone in a ground-made map). After a pose is accepted, a few rival seeds far from it are registered
-(`rival_attempts`) to catch a map that repeats itself (RelocalizerConfig.rival_*).
+``Relocalizer.locate`` is four named steps over named types:
+
+1. ``rank``: the ``candidate_pool`` places nearest in q each bring hypotheses — the yaw head's δθ, its half
+   turn (a corridor looks alike from both ends) and the second yaw peak — as seeds T0 = T_map_place @ R_z(δθ),
+   height-corrected by the scan's and the place's height above the floor (a drone in a ground-made map). Each
+   ``Hypothesis`` is pre-scored in one pass by how much of the scan lands near the map at its seed
+   (refine.NearMapGrid), and ordered by pre-score less a penalty for descriptor distance.
+2. ``register_until_confident``: register (threedeg.refine) best first, a few at most, until a pose is
+   verified confidently; each registration is an ``Attempt``. A weak descriptor costs a registration or two,
+   not the answer, and a scan no seed explains costs a bounded time.
+3. ``look_for_rivals``: after a pose is verified, register a few seeds far from it that overlap the scan as
+   well — a map that repeats itself fits a scan at two places.
+4. ``decide``: the best verified attempt, unless another pose far from it fits alike (``Decision``).
 """
 
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
+from threedeg.config import Settings
 from threedeg.database import PlaceDatabase, floor_height
 from threedeg.errors import InputError
 from threedeg.geometry import pose_to_tum, wrap_angle, yaw_of, yaw_poses
@@ -37,7 +39,6 @@ from threedeg.model.yaw import (
 )
 from threedeg.refine import (
     PaperRefineConfig,
-    RefineConfig,
     RefineOutcome,
     Verification,
     prepare_scan,
@@ -53,91 +54,84 @@ class TooFewPoints(InputError):
     ``locate``, but a stream skips it and goes on."""
 
 
+# ------------------------------------------------------------------------------------ named types
 @dataclass(frozen=True)
-class RelocalizerConfig:
-    refine: RefineConfig | None = None  # None: the database's settings
-    min_points: int = 100  # a cleaned scan with fewer points in range is bad input
-    use_second_yaw: bool = True
-    # Pre-scoring of the hypotheses at T0: share of `prescore_points` scan points with a map point within
-    # about `prescore_m` (refine.NearMapGrid; wide enough for a seed a place spacing and a few degrees off).
-    prescore_points: int = 300
-    prescore_m: float = 1.0
-    min_prescore: float = 0.25  # below this a seed is hopeless: stop trying
-    # The places nearest in q, up to `candidate_pool` of them (at least top_k), bring seeds; all are
-    # pre-scored in one pass (refine.NearMapGrid: ~2 ms for 300 seeds) and registered best first, by
-    # pre-score minus `descriptor_weight` per unit of descriptor distance beyond the nearest place's, at
-    # most `max_attempts` of them. A weak descriptor then costs a registration or two, not the answer.
-    # Measured on all 496 queries of the unseen tunnel (benchmarks/bench_engine.py world, quiet machine,
-    # the model before the stage-2 fine-tune; success / p95 ms): weight 0.5 with 10 attempts 0.956 / 47;
-    # 1.0 with 10 0.958 / 49, with 12 0.966 / 55, with 15 0.968 / 61; the engine before (top 10 by
-    # pre-score, then 5 of the next 90) 0.962 / ~160. With the shipped model and 12: 0.970 / 48.
-    candidate_pool: int = 100
-    descriptor_weight: float = 1.0
-    max_attempts: int = 12
-    # A seed within this of where an earlier registration of the same query converged is skipped.
-    same_seed_m: float = 0.5
-    same_seed_deg: float = 3.0
-    # A registration gives up before its fine stage when its fitness on 300 points is below this
-    # (refine.refine's give_up_below). Measured after the VGICP stages on the unseen tunnel, the
-    # room-and-pillar mine and the straight corridor: registrations that end accepted ≥ 0.50, rejected
-    # ones 0.41 / 0.27 / 0.97 (median); a failed seed then costs ~3 ms instead of ~8.
-    give_up_below: float = 0.4
-    max_height_offset_m: float = 5.0  # largest seed height correction (floor heights of scan and place)
-    # Accept at once a verified pose this good; otherwise keep the best verified one over a few more tries.
-    confident_fitness: float = 0.85
-    attempts_after_accept: int = 2
-    max_shift_m: float = 15.0  # a refined pose this far from its place slid along a corridor: reject
-    # A pose that fits (fitness ≥ the verification's min_fitness) but is degenerate (refine.verify's λ_min)
-    # says the scan's own surfaces leave a direction unconstrained (a featureless straight corridor): any
-    # other place it fits would be degenerate alike, so stop rather than register the remaining seeds.
-    stop_when_degenerate: bool = True
-    # Aliasing: a map that repeats itself (a symmetric corridor's two ends, identical junctions) can fit a
-    # scan equally well at two places. After a pose is accepted, up to `rival_attempts` seeds not yet
-    # registered that lie away from it (farther than rival_seed_m or turned more than rival_seed_deg:
-    # nearer ones converge to the same pose) are registered too (chosen as in _look_for_rivals); when
-    # another pose more than rival_m / rival_deg away fits at least `ambiguity_ratio` as well — verified, or
-    # rejected with a fitness ≥ 0.8 — the answer is "ambiguous", not localized. Measured
-    # (benchmarks/bench_aliasing.py): in a 300 m box corridor a scan near one end fits the other end turned
-    # 180° with a ratio of 1.00; correct poses in the room-and-pillar mine had no verified rival. Two rival
-    # registrations: with one, the model trained longer (13 Dec, R@1 0.63) accepted the far end of the
-    # straight corridor once (seed 1, 1 of 60; ambiguity 0.999 offline); with two, 0 false accepts on both
-    # worlds and seeds, at 2.05 instead of 1.75 registrations per query and the same median / p95
-    # (20.2 / 32.1 ms vs 20.7 / 31.4 ms, bench_engine.py, 120 queries).
-    rival_attempts: int = 2
-    rival_seed_m: float = 4.0
-    rival_seed_deg: float = 45.0
-    rival_m: float = 1.0
-    rival_deg: float = 10.0
-    ambiguity_ratio: float = 0.95
-    # A rival seed is registered only if it overlaps the scan (exact share of probe points within
-    # prescore_m of the map) nearly as well as the accepted seed:
-    # an alias that fits as well after registration fits about as well before it, and skipping the rest
-    # keeps the common case to one or two registrations.
-    rival_prescore_ratio: float = 0.8
-    # A rival registration gives up before its fine stage when its fitness on 300 points is below this
-    # share of the accepted fitness. Measured after the VGICP stages (refine.probe_fitness): registrations
-    # that end accepted had ≥ 0.94 in the room-and-pillar mine and the straight corridor, ≥ 0.62 (1st
-    # percentile; 0.5 at worst, the GICP stage then fixes it) in the unseen tunnel; rejected ones ≤ 0.60
-    # (99th percentile) in the tunnel, ≤ 0.89 in the mine. A rival counts only at ≥ 0.95 of the accepted
-    # fitness, so 0.7 spares the fine stage of almost every non-rival and of no verified rival seen.
-    rival_give_up: float = 0.7
-    rival_candidates: int = 8  # untried seeds away from the accepted pose whose exact overlap is compared
-    # A rival's place is at most this much farther from the scan in q than the accepted one. Measured with
-    # 8 rival registrations per query (100 queries per world): the two aliases found in the straight box
-    # corridor of bench_aliasing.py were 0.03 and 0.24 farther; non-aliases 0.11 (median) and 0.56 (p90).
-    rival_descriptor_margin: float = 0.3
-    spectra_cache_mb: float = 64.0  # keep the places' yaw-feature spectra up to this size (3deg-eq)
-    # 3deg-eq: each place's correlation the Gaussian-weighted mean of its trajectory neighbours' (σ in metres),
-    # threedeg.model.yaw.consensus_correlation; 0: the place's own. Off by default: it lowers the yaw error
-    # before refinement (bench_learning.py, shipped model: 1.60° → 1.50° at σ 2 m; 3.41° → 2.54° for the
-    # model before), but the engine tries the half turn and the second peak anyway — success on the 120
-    # held-out queries of bench_learning --refine was 98 with and without it — and it cost 3 ms more per
-    # query in the search stage (bench_engine.py, unseen tunnel: median 4.9 vs 1.9 ms).
-    yaw_consensus_sigma_m: float = 0.0
-    threads: int = 1  # registration threads
-    # "engine": the prepared map, coarse-to-fine GICP (threedeg.refine.refine); "paper": the authors'
-    # later settings, target rebuilt per query (threedeg.refine.refine_paper), for comparison only.
-    refiner: str = "engine"
+class Hypothesis:
+    """One seed: a place (a row of the database) turned by one yaw, with its cheap scores."""
+
+    row: int  # row in the database's arrays
+    rank: int  # position of its place in the descriptor ranking (0: nearest in q)
+    distance: float  # descriptor distance ‖q − q_place‖
+    seed: np.ndarray  # T0, T_map_sensor
+    prescore: float  # share of the probe points near the map at the seed
+    priority: float  # the registration order: prescore less the descriptor penalty
+
+
+@dataclass
+class Attempt:
+    """One registration of a hypothesis and its verification."""
+
+    hypothesis: Hypothesis
+    outcome: RefineOutcome
+    accepted: bool  # verified, and did not slide away from its place
+    rival: bool = False  # registered by the rival search
+
+    @property
+    def verification(self) -> Verification:
+        return self.outcome.verification
+
+    @property
+    def fitness(self) -> float:
+        return self.outcome.verification.fitness
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self.outcome.pose
+
+    @property
+    def reason(self) -> str:
+        """Why it was rejected ("" when accepted)."""
+        return "" if self.accepted else (self.outcome.verification.reason or "slid")
+
+
+@dataclass
+class Trail:
+    """What the registrations of one query found."""
+
+    attempts: list[Attempt] = field(default_factory=list)
+    untried: list[Hypothesis] = field(default_factory=list)  # seeds still worth a registration
+    degenerate_stop: bool = False
+
+    @property
+    def verified(self) -> list[Attempt]:
+        return [a for a in self.attempts if a.accepted]
+
+    @property
+    def rejected(self) -> list[Attempt]:
+        return [a for a in self.attempts if not a.accepted]
+
+    def best_verified(self, rivals: bool = True) -> Attempt | None:
+        found = [a for a in self.verified if rivals or not a.rival]
+        return max(found, key=lambda a: a.fitness) if found else None
+
+    def best_rejected(self) -> Attempt | None:
+        rejected = self.rejected
+        return max(rejected, key=lambda a: a.fitness) if rejected else None
+
+    def reason_counts(self) -> dict[str, int]:
+        counts: dict[str, int] = {}
+        for a in self.rejected:
+            counts[a.reason] = counts.get(a.reason, 0) + 1
+        return counts
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The answer of one query: the accepted attempt, or why there is none."""
+
+    accepted: Attempt | None
+    rival: Attempt | None = None  # another pose that fits alike (the answer is then "ambiguous")
+    reason: str | None = None  # None when localized
 
 
 @dataclass
@@ -155,10 +149,10 @@ class Candidate:
 @dataclass
 class RelocalizationResult:
     success: bool
-    pose: np.ndarray | None
-    place: int | None
-    fitness: float | None
-    rmse: float | None
+    pose: np.ndarray | None = None
+    place: int | None = None
+    fitness: float | None = None
+    rmse: float | None = None
     candidates: list[Candidate] = field(default_factory=list)
     classes: dict | None = None
     timing_ms: dict = field(default_factory=dict)
@@ -166,7 +160,7 @@ class RelocalizationResult:
     # Why it is not localized (None when it is): "no-seed" (no hypothesis brought the scan near the map),
     # "ambiguous" (two verified poses far apart fit alike), or the rejection of the best-fitting
     # registered pose: "low-fitness", "high-rmse", "degenerate" (refine.REJECTIONS), "slid" (moved more
-    # than max_shift_m from its place).
+    # than search.max_shift_m from its place).
     reason: str | None = None
     rejected: Verification | None = None  # the verification of that best rejected pose
     rejections: dict = field(default_factory=dict)  # reason → count over all registrations
@@ -194,7 +188,7 @@ class RelocalizationResult:
         return f"best pose {self.reason}"
 
     def to_json(self) -> dict:
-        """The ``locate --json`` object of DESIGN.md §3."""
+        """The ``locate --json`` object (docs/design.md, "locate --json")."""
         out = {"success": bool(self.success)}
         if self.pose is not None:
             tum = pose_to_tum(self.pose)[0]
@@ -211,6 +205,7 @@ class RelocalizationResult:
         out["classes"] = None if self.classes is None else {k: _num(v) for k, v in self.classes.items()}
         out["timing_ms"] = {k: _num(self.timing_ms.get(k, 0.0), 3) for k in ("total", "descriptor", "search",
                                                                            "refine")}
+        out["reason"] = self.reason
         return out
 
 
@@ -236,36 +231,49 @@ class Observation:
     floor_height: float = float("nan")  # sensor height above the floor under it (threedeg.database.floor_height)
 
 
-class Relocalizer:
-    def __init__(self, db: PlaceDatabase, config: RelocalizerConfig = RelocalizerConfig()):
-        self.db = db
-        self.config = config
-        base = config.refine or db.config.refine
-        if base.num_threads != config.threads:
-            from dataclasses import replace
+@dataclass(frozen=True)
+class Ranking:
+    """Step 1's output: the top-k candidates reported to the user, and every hypothesis in registration order."""
 
-            base = replace(base, num_threads=config.threads)
-        self.refine_config = base
-        self.paper_config = PaperRefineConfig(num_threads=config.threads)
+    candidates: list[Candidate]
+    hypotheses: list[Hypothesis]
+
+
+# ------------------------------------------------------------------------------------ the engine
+class Relocalizer:
+    def __init__(self, db: PlaceDatabase, settings: Settings | None = None):
+        self.db = db
+        self.settings = settings = settings or Settings()
+        self.search = settings.search
+        self.rivals = settings.rivals
+        self.verification = settings.verification
+        # The stored map was thinned with the database's voxel: registration keeps that, the rest is ours.
+        self.refine_config = replace(settings.registration, map_voxel_m=db.config.refine.map_voxel_m)
+        self.paper_config = PaperRefineConfig(num_threads=self.refine_config.num_threads)
+        self.min_fitness = self.verification.gate(getattr(db, "fitness_gate", None))
         self.prepared = db.prepared_map  # built once here, not on the first query
         self.prepared.prepare_voxelmaps()
-        self.prepared.near_grid(config.prescore_m)
-        # The correlation yaw (3deg-eq) of a query against its pool of places needs each place's feature
-        # spectrum: computing them per query was 2.3 ms of 2.9 for 100 places, so keep them (when small).
-        self._w_spectra = None
-        if getattr(db.model, "variant", None) == "3deg-eq" and db.w.ndim == 3:
-            cols = db.w.shape[-1]
-            if db.w.shape[0] * db.w.shape[1] * (cols // 2 + 1) * 8 <= config.spectra_cache_mb * 2 ** 20:
-                self._w_spectra = spectra(db.w)
-        self._neighbours = self._map_spectra = None
-        if getattr(db.model, "variant", None) == "3deg-eq" and db.w.ndim == 3 and config.yaw_consensus_sigma_m > 0:
-            self._neighbours = nb = place_neighbours(db.poses, config.yaw_consensus_sigma_m)
+        self.prepared.near_grid(self.search.prescore_m)
+        self._prepare_yaw_spectra()
+        self.class_names = tuple(getattr(db.model, "classes", ("straight", "junction", "turn")))
+
+    def _prepare_yaw_spectra(self) -> None:
+        # The correlation yaw (3deg-eq) of a query against its pool needs each place's feature spectrum:
+        # computing them per query is most of the search step's time, so keep them (when small).
+        db, cfg = self.db, self.search
+        self._w_spectra = self._neighbours = self._map_spectra = None
+        if getattr(db.model, "variant", None) != "3deg-eq" or db.w.ndim != 3:
+            return
+        cols = db.w.shape[-1]
+        if db.w.shape[0] * db.w.shape[1] * (cols // 2 + 1) * 8 <= cfg.spectra_cache_mb * 2 ** 20:
+            self._w_spectra = spectra(db.w)
+        if cfg.yaw_consensus_sigma_m > 0:
+            self._neighbours = nb = place_neighbours(db.poses, cfg.yaw_consensus_sigma_m)
             self._map_spectra = ((lambda ix: to_map_frame(spectra(db.w[ix]), nb.heading[ix]))
                                  if self._w_spectra is None else to_map_frame(self._w_spectra, nb.heading))
             self._w_spectra = None  # _yaws uses the map-frame copy alone: don't keep both
-        self.class_names = tuple(getattr(db.model, "classes", ("straight", "junction", "turn")))
 
-    # ------------------------------------------------------------------------------------ stages
+    # ------------------------------------------------------------------------------- the scan
     def clean(self, points: np.ndarray, source: str = "scan") -> np.ndarray:
         """Finite points within the LiDAR's range limits; InputError when too few remain."""
         pts = np.asarray(points)
@@ -273,8 +281,7 @@ class Relocalizer:
             raise InputError(f"{source}: expected an (N, 3) point array, got shape {pts.shape}")
         pts = pts[:, :3].astype(np.float32, copy=False)
         # A NaN or inf coordinate makes r² NaN or inf, which neither range test lets through: one pass
-        # instead of an isfinite mask (0.36 ms for a 30k-point scan). np.compress is ~6× faster than a
-        # boolean index on (N, 3) arrays.
+        # instead of an isfinite mask.
         r2 = np.einsum("ij,ij->i", pts, pts)
         lid = self.db.lidar
         keep = r2 >= lid.range_min_m ** 2
@@ -282,9 +289,9 @@ class Relocalizer:
         if not np.isfinite(lid.range_max_m):
             keep &= np.isfinite(r2)
         pts = pts.copy() if keep.all() else np.compress(keep, pts, axis=0)
-        if len(pts) < self.config.min_points:
+        if len(pts) < self.search.min_points:
             raise TooFewPoints(f"{source}: only {len(pts)} finite points within the LiDAR's range "
-                             f"{lid.range_min_m:g}–{lid.range_max_m:g} m (need {self.config.min_points})")
+                               f"{lid.range_min_m:g}–{lid.range_max_m:g} m (need {self.search.min_points})")
         return pts
 
     def observe(self, points: np.ndarray, source: str = "scan") -> Observation:
@@ -306,48 +313,60 @@ class Relocalizer:
         if top_k < 1:
             raise InputError(f"--top-k must be ≥ 1, not {top_k}")
         t0 = time.perf_counter()
-        db = self.db
-        pool = max(top_k, self.config.candidate_pool)
-        dist, idx = db.index.query(obs.q, pool)
-        k = min(top_k, len(idx))
-        yaw, second = self._yaws(obs, idx)
-        candidates = [Candidate(int(db.place_ids[i]), float(d), float(y))
-                      for i, d, y in zip(idx[:k], dist[:k], yaw)]
-        t1 = time.perf_counter()
-
         scan = prepare_scan(obs.points, self.refine_config)
-        probe = scan.probe(self.config.prescore_points)
-        search = _Search()
-        self._try(obs, scan, probe, idx, dist, yaw, second, candidates, self.config.max_attempts, search)
-        if search.verified and self.config.rival_attempts > 0:
-            self._look_for_rivals(obs, scan, probe, search)
-        best, rival = search.decide(self.config)
+        probe = scan.probe(self.search.prescore_points)
+        ranking = self.rank(obs, probe, top_k)
+        t1 = time.perf_counter()
+        trail = self.register_until_confident(obs, scan, ranking.hypotheses)
+        if trail.verified and self.rivals.attempts > 0:
+            self.look_for_rivals(obs, scan, probe, trail)
+        decision = decide(trail, self.rivals)
         t2 = time.perf_counter()
         timing = {"descriptor": obs.descriptor_ms, "search": 1000 * (t1 - t0), "refine": 1000 * (t2 - t1)}
         timing["total"] = timing["descriptor"] + timing["search"] + timing["refine"]
-        counts = dict(search.counts)
-        if best is not None and rival is not None:
-            counts["ambiguous"] = counts.get("ambiguous", 0) + 1
-            return RelocalizationResult(False, None, None, None, None, candidates, obs.classes, timing,
-                                        search.attempts, "ambiguous", best[1].verification, counts, rival[1].pose)
-        if best is None:
-            reason = search.best_rejected[0] if search.best_rejected is not None else "no-seed"
-            rejected = search.best_rejected[1] if search.best_rejected is not None else None
-            return RelocalizationResult(False, None, None, None, None, candidates, obs.classes, timing,
-                                        search.attempts, reason, rejected, counts)
-        place, out, _ = best
-        return RelocalizationResult(True, out.pose, place, out.verification.fitness, out.verification.rmse,
-                                    candidates, obs.classes, timing, search.attempts, None, None, counts)
+        return self._result(obs, ranking, trail, decision, timing)
+
+    # ------------------------------------------------------------------------------- 1. rank
+    def rank(self, obs: Observation, probe: np.ndarray, top_k: int) -> Ranking:
+        """The top-k candidates and every hypothesis of the pool, in registration order."""
+        db, cfg = self.db, self.search
+        dist, idx = db.index.query(obs.q, max(top_k, cfg.candidate_pool))
+        dist, idx = np.atleast_1d(dist).astype(np.float64), np.atleast_1d(idx)
+        yaw, second = self._yaws(obs, idx)
+        k = min(top_k, len(idx))
+        candidates = [Candidate(int(db.place_ids[i]), float(d), float(y))
+                      for i, d, y in zip(idx[:k], dist[:k], yaw)]
+        ranks, angles = self._seed_angles(yaw, second)
+        seeds = db.poses[idx[ranks]] @ yaw_poses(angles)
+        seeds[:, 2, 3] += self._height_offsets(obs, idx)[ranks]
+        scores = self.prepared.near_grid(cfg.prescore_m).share_near(probe, seeds)
+        priority = scores - cfg.descriptor_weight * (dist[ranks] - float(np.min(dist)))
+        order = np.lexsort((np.arange(len(ranks)), -np.round(priority, 3)))  # stable: ties by rank
+        hypotheses = [Hypothesis(int(idx[ranks[h]]), int(ranks[h]), float(dist[ranks[h]]), seeds[h],
+                                 float(scores[h]), float(priority[h])) for h in order]
+        return Ranking(candidates, hypotheses)
+
+    def _seed_angles(self, yaw: np.ndarray, second: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """(rank, yaw) of every hypothesis: per rank δθ, δθ + π, and the second peak where it differs from
+        both (in a corridor the second peak is often the half turn itself)."""
+        angles = np.stack([yaw, yaw + np.pi, yaw if second is None else second], axis=1)
+        use = np.ones_like(angles, dtype=bool)
+        if second is None:
+            use[:, 2] = False
+        else:
+            apart = np.radians(self.search.second_yaw_apart_deg)
+            use[:, 2] = (np.abs(wrap_angle(second - yaw)) > apart) & (np.abs(wrap_angle(second - yaw - np.pi)) > apart)
+        return np.nonzero(use)[0], angles[use]
 
     def _height_offsets(self, obs: Observation, idx: np.ndarray) -> np.ndarray:
         """How much higher the scan's sensor sits above the floor than each place's (0 when either is
-        unknown or the two agree within 0.3 m): a drone querying a map made by a ground robot, or the
-        reverse."""
+        unknown or the two agree within the dead-band): a drone querying a map made by a ground robot."""
+        cfg = self.search
         if self.db.floor_heights is None or not np.isfinite(obs.floor_height):
             return np.zeros(len(idx))
         dz = obs.floor_height - np.asarray(self.db.floor_heights, dtype=np.float64)[idx]
-        dz = np.where(np.isfinite(dz) & (np.abs(dz) >= 0.3), dz, 0.0)
-        return np.clip(dz, -self.config.max_height_offset_m, self.config.max_height_offset_m)
+        dz = np.where(np.isfinite(dz) & (np.abs(dz) >= cfg.height_deadband_m), dz, 0.0)
+        return np.clip(dz, -cfg.max_height_offset_m, cfg.max_height_offset_m)
 
     def _yaws(self, obs: Observation, idx: np.ndarray):
         if self._neighbours is not None:
@@ -360,185 +379,146 @@ class Relocalizer:
             est = self.db.model.yaw(obs.w, self.db.w[idx])
         yaw = np.asarray(est.yaw_rad, dtype=np.float64).reshape(-1)
         second = None
-        if self.config.use_second_yaw and getattr(est, "second_yaw_rad", None) is not None:
+        if self.search.use_second_yaw and getattr(est, "second_yaw_rad", None) is not None:
             second = np.asarray(est.second_yaw_rad, dtype=np.float64).reshape(-1)
         return yaw, second
 
-    def _try(self, obs, scan, probe, idx, dist, yaw, second, candidates, max_attempts: int,
-             search: _Search) -> None:
-        """Register the seeds of places ``idx`` best pre-score first, into ``search``: the verified poses,
-        the rejections, and the seeds left untried (for the rival search)."""
-        db = self.db
-        # Hypotheses: every place's yaw, its half turn (corridors look alike from both ends) and the
-        # model's second yaw peak. Each is pre-scored by how much of the scan lands near the map at T0
-        # (cheap: a few hundred points, one grid lookup each), and registered best first.
-        # Built for all places at once (a pool of 100 places has ~300 hypotheses): per rank y, y + π, then
-        # the second peak where it differs from both by more than 20° (in a corridor the second peak is
-        # often the half turn itself, and registering it twice wasted an attempt).
-        angles = np.stack([yaw, yaw + np.pi, yaw if second is None else second], axis=1)
-        use = np.ones_like(angles, dtype=bool)
-        if second is None:
-            use[:, 2] = False
-        else:
-            apart = np.radians(20)
-            use[:, 2] = (np.abs(wrap_angle(second - yaw)) > apart) & (np.abs(wrap_angle(second - yaw - np.pi)) > apart)
-        ranks = np.nonzero(use)[0]
-        angles = angles[use]
-        seeds = db.poses[np.asarray(idx)[ranks]] @ yaw_poses(angles)
-        seeds[:, 2, 3] += self._height_offsets(obs, np.asarray(idx))[ranks]
-        hypotheses = list(zip(ranks.tolist(), seeds))  # (rank, T0)
-        scores = _prescore(self.prepared, probe, seeds, self.config.prescore_m)
-        priority = scores - self.config.descriptor_weight * (np.asarray(dist)[ranks] - float(np.min(dist)))
-        order = np.lexsort((np.arange(len(hypotheses)), -np.round(priority, 3)))
-        attempts = 0
-        first_verified = len(search.verified)
-        stop = len(order)
+    # ------------------------------------------------------------------------------- 2. register
+    def register_until_confident(self, obs: Observation, scan, hypotheses: list[Hypothesis]) -> Trail:
+        """Register hypotheses best first until one verifies confidently, the attempts run out, or the
+        remaining seeds are hopeless."""
+        cfg = self.search
+        trail = Trail()
         landed: list[np.ndarray] = []  # where this query's registrations converged
-        skipped: list[int] = []
-        for n, h in enumerate(order):
-            if scores[h] < self.config.min_prescore or attempts >= max_attempts:
+        skipped: list[Hypothesis] = []
+        stop = len(hypotheses)
+        for n, h in enumerate(hypotheses):
+            if h.prescore < cfg.min_prescore or len(trail.attempts) >= cfg.max_attempts:
                 stop = n
                 break
-            rank, T0 = hypotheses[h]
-            # Neighbouring places bring seeds that converge to the same pose: a seed next to a pose an
-            # earlier registration of this query landed on would only repeat it, so the attempt goes to
-            # the next, different seed.
-            if any(_near(T0, pose, self.config.same_seed_m, self.config.same_seed_deg) for pose in landed):
+            # A seed next to where an earlier registration landed would only repeat it.
+            if any(_near(h.seed, pose, cfg.same_seed_m, cfg.same_seed_deg) for pose in landed):
                 skipped.append(h)
                 continue
-            attempts += 1
-            out, ok = self._register(obs, scan, idx[rank], T0, float(dist[rank]), self.config.give_up_below)
-            landed.append(out.pose)
-            v = out.verification
-            if candidates is not None and rank < len(candidates):
-                c = candidates[rank]
-                if c.fitness is None or v.fitness > c.fitness:
-                    c.fitness = v.fitness
-            if ok:
-                search.verified.append((int(db.place_ids[idx[rank]]), out, float(dist[rank])))
-                if search.best_seed is None or scores[h] > search.best_prescore:
-                    search.best_prescore, search.best_seed = float(scores[h]), T0
-            else:
-                search.reject(v.reason or "slid", v, out)
-                if v.reason == "degenerate" and self.config.stop_when_degenerate and not search.verified:
-                    search.degenerate_stop = True
-                    stop = n + 1
-                    break
-            found = search.verified[first_verified:]
-            if found and (max(o.verification.fitness for _, o, _ in found) >= self.config.confident_fitness
-                          or attempts >= self.config.attempts_after_accept + 1):
+            attempt = self._register(obs, scan, h, cfg.give_up_below)
+            trail.attempts.append(attempt)
+            landed.append(attempt.pose)
+            if not attempt.accepted and attempt.reason == "degenerate" and cfg.stop_when_degenerate \
+                    and not trail.verified:
+                # Any other place this scan fits would be degenerate alike (a featureless corridor).
+                trail.degenerate_stop = True
                 stop = n + 1
                 break
-        search.attempts += attempts
-        for h in [*skipped, *order[stop:]]:
-            rank, T0 = hypotheses[h]
-            if scores[h] >= self.config.min_prescore:
-                search.untried.append((float(scores[h]), int(idx[rank]), float(dist[rank]), T0))
+            best = trail.best_verified()
+            if best is not None and (best.fitness >= cfg.confident_fitness
+                                     or len(trail.attempts) >= cfg.settle_attempts):
+                stop = n + 1
+                break
+        trail.untried = [h for h in [*skipped, *hypotheses[stop:]] if h.prescore >= cfg.min_prescore]
+        return trail
 
-    def _register(self, obs, scan, i: int, T0: np.ndarray, distance: float,
-                  give_up_below: float = 0.0) -> tuple[RefineOutcome, bool]:
-        """Register the scan from seed T0 at place index i; (outcome, verified and not slid away)."""
+    def _register(self, obs: Observation, scan, h: Hypothesis, give_up_below: float = 0.0,
+                  rival: bool = False) -> Attempt:
+        """Register the scan from the hypothesis's seed and verify it."""
         db, cfg = self.db, self.refine_config
-        if self.config.refiner == "paper":
-            pose = refine_paper(db.map_points, obs.points, T0, db.poses[i][:3, 3], self.paper_config)
-            out = RefineOutcome(pose, True, verify(self.prepared, scan, pose, cfg), 0)
+        if self.search.refiner == "paper":
+            pose = refine_paper(db.map_points, obs.points, h.seed, db.poses[h.row][:3, 3], self.paper_config)
+            out = RefineOutcome(pose, True, verify(self.prepared, scan, pose, self.verification, self.min_fitness), 0)
         else:
-            out = refine(self.prepared, scan, T0, distance, cfg, give_up_below)
-        shift = float(np.linalg.norm(out.pose[:3, 3] - db.poses[i][:3, 3]))
-        return out, bool(out.verification.accepted and shift <= self.config.max_shift_m)
+            out = refine(self.prepared, scan, h.seed, h.distance, cfg, give_up_below, self.verification,
+                         self.min_fitness)
+        shift = float(np.linalg.norm(out.pose[:3, 3] - db.poses[h.row][:3, 3]))
+        return Attempt(h, out, bool(out.verification.accepted and shift <= self.search.max_shift_m), rival)
 
-    def _look_for_rivals(self, obs, scan, probe, search: _Search) -> None:
-        """Register a few untried seeds away from the best verified pose (see RelocalizerConfig.rival_*)."""
-        cfg = self.config
-        accepted_place, accepted, accepted_distance = max(search.verified, key=lambda r: r[1].verification.fitness)
-        best = accepted.pose
-        accepted_q = self.db.q[int(np.flatnonzero(self.db.place_ids == accepted_place)[0])]
-        away = []
-        # An alias looks alike to the descriptor too, so rival seeds are gathered nearest in q first (then
-        # by pre-score), and a place much farther from the scan in q than the accepted one is none. In a
-        # featureless corridor every seed along it overlaps the scan about as well (exact overlaps
-        # 0.96–0.97 at 1 m), so an order by overlap alone registered a seed from the middle while the other
-        # end, turned 180° and the second place in q, fitted as well (bench_aliasing.py, straight, seed 0).
-        # "Nearest in q" is to the scan or to the accepted place, whichever is nearer: where the descriptor
-        # ranked the true place low (its seed accepted late in the pool), its twin in a repeating map is as
-        # far from the scan but next to the accepted place (test_relocalize's twin tunnels).
-        untried = search.untried
-        to_accepted = np.linalg.norm(self.db.q[[u[1] for u in untried]] - accepted_q, axis=1) if untried else []
-        nearness = [(min(u[2], float(a)), -u[0]) for u, a in zip(untried, to_accepted)]
-        for n in sorted(range(len(untried)), key=nearness.__getitem__):
-            _score, i, distance, T0 = untried[n]
-            if distance > accepted_distance + cfg.rival_descriptor_margin:
-                continue
-            dt, dr = relative_pose_error(T0, best)
-            if dt >= cfg.rival_seed_m or dr >= cfg.rival_seed_deg:  # nearer ones converge to the same pose
-                away.append((i, distance, T0))
-                if len(away) >= cfg.rival_candidates:
-                    break
+    # ------------------------------------------------------------------------------- 3. rivals
+    def look_for_rivals(self, obs: Observation, scan, probe: np.ndarray, trail: Trail) -> None:
+        """Register a few untried seeds away from the best verified pose that overlap the scan about as
+        well as its seed did: an alias that fits as well after registration fits about as well before."""
+        cfg = self.rivals
+        accepted = trail.best_verified()
+        away = self._rival_seeds(trail, accepted)
         if not away:
             return
         # The grid's pre-score is coarse (a tunnel is "near the map" from almost any seed in it), so the
-        # gate compares exact overlaps (k-d tree, ~0.2 ms a seed) of the accepted seed and the rivals.
-        exact = _overlap(self.prepared, probe, np.stack([search.best_seed] + [T0 for _, _, T0 in away]),
-                         cfg.prescore_m)
-        # Best first by overlap less the descriptor penalty of the main search: the same place turned
-        # 180° (nearest in q, but overlapping less) comes after the other end of a symmetric corridor.
-        priority = exact[1:] - cfg.descriptor_weight * (np.array([d for _, d, _ in away]) - accepted_distance)
+        # gate compares exact overlaps (k-d tree) of the accepted seed and the rivals.
+        reference = max((a for a in trail.verified if not a.rival), key=lambda a: a.hypothesis.prescore)
+        exact = _overlap(self.prepared, probe, np.stack([reference.hypothesis.seed] + [h.seed for h in away]),
+                         self.search.prescore_m)
+        # Best first by overlap less the main search's descriptor penalty: the same place turned 180°
+        # (nearest in q, overlapping less) comes after the other end of a symmetric corridor.
+        penalty = self.search.descriptor_weight * (np.array([h.distance for h in away])
+                                                   - accepted.hypothesis.distance)
         tried = 0
-        for j in np.argsort(-priority, kind="stable"):
-            i, distance, T0 = away[j]
-            if tried >= cfg.rival_attempts:
+        for j in np.argsort(-(exact[1:] - penalty), kind="stable"):
+            if tried >= cfg.attempts:
                 break
-            if exact[1 + j] < cfg.rival_prescore_ratio * exact[0]:
+            if exact[1 + j] < cfg.prescore_ratio * exact[0]:
                 continue  # it overlaps the scan much less than the accepted seed did: not an alias
             tried += 1
-            # Only a pose that fits about as well as the accepted one matters here: give up early on the
-            # rest (see rival_give_up).
-            out, ok = self._register(obs, scan, i, T0, distance,
-                                     cfg.rival_give_up * accepted.verification.fitness)
-            if ok:
-                search.verified.append((int(self.db.place_ids[i]), out, distance))
-            else:
-                search.reject(out.verification.reason or "slid", out.verification, out)
-        search.attempts += tried
+            trail.attempts.append(self._register(obs, scan, away[j], cfg.give_up * accepted.fitness, rival=True))
 
-
-class _Search:
-    """What the registrations of one query found: verified poses, why the others were rejected."""
-
-    def __init__(self):
-        self.verified: list[tuple[int, RefineOutcome, float]] = []  # (place id, outcome, descriptor distance)
-        self.counts: dict[str, int] = {}
-        self.best_rejected: tuple[str, Verification] | None = None  # the best-fitting rejected pose
-        self.untried: list[tuple[float, int, float, np.ndarray]] = []  # (pre-score, place index, distance, T0)
-        self.best_prescore = 0.0  # pre-score of the best-overlapping seed that verified
-        self.best_seed: np.ndarray | None = None  # that seed
-        self.near_misses: list[tuple[None, RefineOutcome, float]] = []  # rejected poses with fitness ≥ 0.8
-        self.attempts = 0
-        self.degenerate_stop = False
-
-    def reject(self, reason: str, v: Verification, outcome: RefineOutcome | None = None) -> None:
-        self.counts[reason] = self.counts.get(reason, 0) + 1
-        if self.best_rejected is None or v.fitness > self.best_rejected[1].fitness:
-            self.best_rejected = (reason, v)
-        if outcome is not None and v.fitness >= 0.8:  # fits, if not well enough to accept: a possible rival
-            self.near_misses.append((None, outcome, float("nan")))
-
-    def decide(self, cfg: RelocalizerConfig):
-        """(best verified (place, outcome) or None, a rival that fits alike far from it or None)."""
-        if not self.verified:
-            return None, None
-        best = max(self.verified, key=lambda r: r[1].verification.fitness)
-        f = best[1].verification.fitness
-        # A pose rejected only for falling just below the fitness gate still fits about as well: in a
-        # symmetric corridor the true place fitted 0.917 while the other end, turned 180°, passed at 0.953
-        # (bench_aliasing.py, straight, seed 1); that is an ambiguity, not a win for the other end.
-        for other in [*self.verified, *self.near_misses]:
-            if other is best or other[1].verification.fitness < cfg.ambiguity_ratio * f:
+    def _rival_seeds(self, trail: Trail, accepted: Attempt) -> list[Hypothesis]:
+        """Untried seeds away from the accepted pose, nearest in q first (to the scan or to the accepted
+        place, whichever is nearer: a twin in a repeating map is as far from the scan as the true place but
+        next to it in q); a place much farther from the scan in q than the accepted one is no alias."""
+        cfg, q = self.rivals, self.db.q
+        untried = trail.untried
+        if not untried:
+            return []
+        to_accepted = np.linalg.norm(q[[h.row for h in untried]] - q[accepted.hypothesis.row], axis=1)
+        nearness = [(min(h.distance, float(a)), -h.prescore) for h, a in zip(untried, to_accepted)]
+        away: list[Hypothesis] = []
+        for n in sorted(range(len(untried)), key=nearness.__getitem__):
+            h = untried[n]
+            if h.distance > accepted.hypothesis.distance + cfg.descriptor_margin:
                 continue
-            dt, dr = relative_pose_error(other[1].pose, best[1].pose)
-            if dt > cfg.rival_m or dr > cfg.rival_deg:
-                return best, other
-        return best, None
+            dt, dr = relative_pose_error(h.seed, accepted.pose)
+            if dt >= cfg.seed_m or dr >= cfg.seed_deg:  # nearer ones converge to the same pose
+                away.append(h)
+                if len(away) >= cfg.candidates:
+                    break
+        return away
+
+    # ------------------------------------------------------------------------------- the answer
+    def _result(self, obs: Observation, ranking: Ranking, trail: Trail, decision: Decision,
+                timing: dict) -> RelocalizationResult:
+        candidates = ranking.candidates
+        for a in trail.attempts:  # a candidate's fitness: the best of its main-search registrations
+            c = candidates[a.hypothesis.rank] if a.hypothesis.rank < len(candidates) and not a.rival else None
+            if c is not None and (c.fitness is None or a.fitness > c.fitness):
+                c.fitness = a.fitness
+        counts = trail.reason_counts()
+        common = dict(candidates=candidates, classes=obs.classes, timing_ms=timing, attempts=len(trail.attempts),
+                      rejections=counts)
+        if decision.accepted is None:
+            worst = trail.best_rejected()
+            return RelocalizationResult(False, reason=decision.reason,
+                                        rejected=None if worst is None else worst.verification, **common)
+        best = decision.accepted
+        if decision.rival is not None:
+            counts["ambiguous"] = counts.get("ambiguous", 0) + 1
+            return RelocalizationResult(False, reason="ambiguous", rejected=best.verification,
+                                        rival_pose=decision.rival.pose, **common)
+        return RelocalizationResult(True, pose=best.pose, place=int(self.db.place_ids[best.hypothesis.row]),
+                                    fitness=best.fitness, rmse=best.verification.rmse, **common)
+
+
+# ------------------------------------------------------------------------------------ 4. decide
+def decide(trail: Trail, cfg) -> Decision:
+    """The best verified attempt, unless another pose far from it fits about as well. A pose rejected only
+    for falling just below the gate still fits about as well: that is an ambiguity, not a win for the other."""
+    best = trail.best_verified()
+    if best is None:
+        worst = trail.best_rejected()
+        return Decision(None, reason="no-seed" if worst is None else worst.reason)
+    near_misses = [a for a in trail.rejected if a.fitness >= cfg.near_miss_fitness]
+    for other in [*trail.verified, *near_misses]:
+        if other is best or other.fitness < cfg.ambiguity_ratio * best.fitness:
+            continue
+        dt, dr = relative_pose_error(other.pose, best.pose)
+        if dt > cfg.apart_m or dr > cfg.apart_deg:
+            return Decision(best, other, "ambiguous")
+    return Decision(best)
 
 
 def _near(a: np.ndarray, b: np.ndarray, max_m: float, max_deg: float) -> bool:
@@ -553,21 +533,17 @@ def _overlap(prepared, probe: np.ndarray, seeds: np.ndarray, radius_m: float) ->
     return np.mean(d.reshape(len(seeds), -1) <= radius_m, axis=1)
 
 
-def _prescore(prepared, probe: np.ndarray, seeds: np.ndarray, radius_m: float) -> np.ndarray:
-    """(H,) share of the probe points near the map (within about radius_m, refine.NearMapGrid) at each of H
-    seeds: one lookup per moved point."""
-    return prepared.near_grid(radius_m).share_near(probe, seeds)
-
-
-def cmd_locate(scan: Path, db: Path, top_k: int = 10, json_out: bool = False) -> int:
+def cmd_locate(scan: Path, db: Path, top_k: int = 10, json_out: bool = False, config: Path | None = None) -> int:
     """``threedeg locate``: exit 0 localized, 1 not localized (the result is printed either way)."""
+    from threedeg.config import load_settings
     from threedeg.io import read_points
 
     if top_k < 1:
         raise InputError(f"--top-k must be ≥ 1, not {top_k}")
+    settings = load_settings(config)
     cloud = read_points(scan)
     database = PlaceDatabase.load(db)
-    result = Relocalizer(database).locate(cloud.xyz, top_k=top_k, source=str(scan))
+    result = Relocalizer(database, settings).locate(cloud.xyz, top_k=top_k, source=str(scan))
     if json_out:
         print(json.dumps(result.to_json()))
     else:

@@ -18,6 +18,7 @@ from threedeg.evaluate.report import SUMMARY_ROWS, _fmt, lookup, write_report
 from threedeg.evaluate.resources import ResourceMonitor, cpu_seconds
 from threedeg.evaluate.runner import MethodRun, QueryRecord, iter_queries
 from threedeg.evaluate.summary import summarize
+from threedeg.io.outputs import check_output_dir
 from threedeg.io.sequence import Sequence
 
 
@@ -29,7 +30,7 @@ def place_pose_table(db) -> np.ndarray:
     return table
 
 
-def evaluate_database(db, dirs, top_k: int = 25, progress=None, relocalizer_config=None, stride: int = 1,
+def evaluate_database(db, dirs, top_k: int = 25, progress=None, settings=None, stride: int = 1,
                       recall_k: int = 25):
     """Locate every scan of ``dirs`` with the engine; returns (MethodRun, notes).
 
@@ -39,9 +40,9 @@ def evaluate_database(db, dirs, top_k: int = 25, progress=None, relocalizer_conf
     """
     import time
 
-    from threedeg.relocalize import Relocalizer, RelocalizerConfig
+    from threedeg.relocalize import Relocalizer
 
-    reloc = Relocalizer(db, relocalizer_config or RelocalizerConfig())
+    reloc = Relocalizer(db, settings)
     records, notes = [], []
     unusable = 0
     with ResourceMonitor() as mon:
@@ -110,17 +111,19 @@ def print_tables(name: str, summary: dict, notes: list[str], console=None) -> No
 
 
 def cmd_evaluate(dirs: list[Path], db: Path, json_out: bool = False, report: Path | None = None,
-                 top_k: int = 25) -> int:
+                 top_k: int = 25, config: Path | None = None) -> int:
+    from threedeg.config import load_settings
     from threedeg.database import PlaceDatabase
 
     if top_k < 1:
         raise InputError(f"--top-k must be ≥ 1, not {top_k}")
     if not dirs:
         raise InputError("evaluate: give at least one sequence folder")
+    if report is not None:  # before any work: new, empty or an earlier report, holding none of the inputs
+        report = check_output_dir(report, "report", inputs=(*dirs, db), option="--report")
+    settings = load_settings(config)
     total = _open_sequences(dirs)
     database = PlaceDatabase.load(db)
-    if report is not None and report.exists() and not report.is_dir():
-        raise InputError(f"{report}: exists and is not a folder")
 
     progress = None
     bar = None
@@ -134,7 +137,7 @@ def cmd_evaluate(dirs: list[Path], db: Path, json_out: bool = False, report: Pat
         def progress():
             bar.advance(task)
     try:
-        run, notes = evaluate_database(database, dirs, top_k=top_k, progress=progress)
+        run, notes = evaluate_database(database, dirs, top_k=top_k, progress=progress, settings=settings)
     finally:
         if bar is not None:
             bar.stop()
@@ -142,6 +145,7 @@ def cmd_evaluate(dirs: list[Path], db: Path, json_out: bool = False, report: Pat
     summary = summarize(run.records, place_poses, run.usage)
     summary["skipped"] = notes + summary["skipped"]
     summary["top_k"] = top_k
+    summary["settings"] = settings.to_dict()  # what it ran with, so a figure can be reproduced
     if report is not None:
         cmd = "threedeg evaluate --db " + str(db) + " " + " ".join(map(str, dirs)) + f" --top-k {top_k}"
         write_report(report, [run], {run.name: summary}, place_poses, database.map_points,

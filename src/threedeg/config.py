@@ -1,0 +1,224 @@
+"""Settings: the typed groups every command runs with, and their YAML form.
+
+``threedeg config`` prints ``Settings()`` as YAML; ``--config FILE`` reads such a file back (any subset of
+the keys; the rest keep their defaults). An unknown key or a value of the wrong type is bad input. A database
+records the settings it was built with, an evaluation report those it ran with. Why each default is what it
+is (the measurements behind it) is in docs/tuning.md, keyed by group and field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import stat
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from threedeg.errors import InputError
+from threedeg.partition import PartitionConfig
+from threedeg.refine import RefineConfig, RegistrationStage, VerificationConfig
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    """Rank the hypotheses (place × yaw) and register the best until one is confidently verified."""
+
+    min_points: int = 100  # a cleaned scan with fewer points in range is bad input
+    candidate_pool: int = 100  # places nearest in q that bring seeds (at least top_k)
+    descriptor_weight: float = 1.0  # pre-score penalty per unit of descriptor distance beyond the nearest
+    max_attempts: int = 12  # registrations before giving up
+    use_second_yaw: bool = True  # the yaw head's second peak also brings a seed
+    second_yaw_apart_deg: float = 20.0  # …unless it is this close to the yaw or its half turn
+    prescore_points: int = 300  # scan points the cheap overlap tests look at
+    prescore_m: float = 1.0  # "near the map" radius of the pre-score
+    min_prescore: float = 0.25  # a seed overlapping less than this is hopeless: stop
+    same_seed_m: float = 0.5  # a seed this near an earlier registration's result is skipped
+    same_seed_deg: float = 3.0
+    give_up_below: float = 0.4  # probe fitness before the fine stage under which a registration stops
+    confident_fitness: float = 0.85  # accept at once a verified pose this good
+    settle_attempts: int = 3  # …otherwise, with a verified pose in hand, stop once this many registrations ran
+    max_shift_m: float = 15.0  # a pose this far from its place slid along a corridor: rejected
+    stop_when_degenerate: bool = True  # a fitting but degenerate pose ends the search
+    max_height_offset_m: float = 5.0  # largest seed height correction (scan vs place floor height)
+    height_deadband_m: float = 0.3  # floor heights closer than this count as equal
+    yaw_consensus_sigma_m: float = 0.0  # 3deg-eq: sum the trajectory neighbours' correlations (0: off)
+    spectra_cache_mb: float = 64.0  # keep the places' yaw spectra up to this size
+    refiner: str = "engine"  # "engine", or "paper" (the authors' settings, for comparison only)
+
+    def __post_init__(self):
+        if self.refiner not in ("engine", "paper"):
+            raise ValueError(f"refiner must be 'engine' or 'paper', not {self.refiner!r}")
+
+
+@dataclass(frozen=True)
+class RivalConfig:
+    """After a pose is accepted, register a few seeds away from it: a map that repeats itself is ambiguous."""
+
+    attempts: int = 2  # rival registrations at most
+    candidates: int = 8  # untried seeds away from the accepted pose whose exact overlap is compared
+    seed_m: float = 4.0  # a seed nearer than this (and turned less than seed_deg) converges to the same pose
+    seed_deg: float = 45.0
+    descriptor_margin: float = 0.3  # a rival's place is at most this much farther from the scan in q
+    prescore_ratio: float = 0.8  # a rival seed must overlap the scan this well relative to the accepted seed
+    give_up: float = 0.7  # a rival registration stops early below this share of the accepted fitness
+    apart_m: float = 1.0  # poses farther apart than this (or apart_deg) are different answers
+    apart_deg: float = 10.0
+    ambiguity_ratio: float = 0.95  # a different pose fitting this well relative to the best: ambiguous
+    near_miss_fitness: float = 0.8  # a rejected pose fitting this well can still be a rival
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """How ``build-db`` turns a map and its trajectory into places."""
+
+    spacing_m: float = 0.0  # keep trajectory poses at least this far apart (0: all)
+    batch_size: int = 16  # places per describe() call while building
+    min_fov_overlap: float = 0.5  # the model's image must cover this share of the scan LiDAR's vertical FOV
+
+
+@dataclass(frozen=True)
+class Settings:
+    search: SearchConfig = field(default_factory=SearchConfig)
+    verification: VerificationConfig = field(default_factory=VerificationConfig)
+    rivals: RivalConfig = field(default_factory=RivalConfig)
+    registration: RefineConfig = field(default_factory=RefineConfig)
+    partition: PartitionConfig = field(default_factory=PartitionConfig)
+    build: BuildConfig = field(default_factory=BuildConfig)
+
+    def replace(self, **groups) -> Settings:
+        """A copy with fields of groups changed: ``s.replace(search={"max_attempts": 4})``."""
+        changed = {name: dataclasses.replace(getattr(self, name), **values) for name, values in groups.items()}
+        return dataclasses.replace(self, **changed)
+
+    def to_dict(self) -> dict:
+        return to_plain(self)
+
+    @classmethod
+    def from_dict(cls, data, source: str = "config") -> Settings:
+        """Settings from nested plain values; InputError naming ``source`` and the key for anything unexpected."""
+        try:
+            return from_plain(cls, data, "")
+        except _SettingError as exc:
+            raise InputError(f"{source}: {exc}") from None
+
+
+# ------------------------------------------------------------------------------------- plain ⇄ typed
+def to_plain(obj):
+    """A dataclass as nested dicts, lists and numbers (inf as the string ".inf" is YAML's own spelling)."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (tuple, list)):
+        return [to_plain(v) for v in obj]
+    return obj
+
+
+class _SettingError(ValueError):
+    """A bad value at a key path ("search.max_attempts: expected an integer …")."""
+
+
+def _key(where: str, name: str) -> str:
+    return f"{where}.{name}" if where else name
+
+
+def from_plain(cls, data, where: str = ""):
+    """``cls`` (a dataclass) from nested plain values; _SettingError naming the key for anything unexpected."""
+    import difflib
+
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise _SettingError(f"{where or 'settings'}: expected a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    for key in data:
+        if key not in names:
+            near = difflib.get_close_matches(str(key), names, n=1)
+            hint = f" (did you mean '{_key(where, near[0])}'?)" if near else f" (known: {', '.join(names)})"
+            raise _SettingError(f"unknown key '{_key(where, str(key))}'{hint}")
+    values = {name: _coerce(hints[name], value, _key(where, name)) for name, value in data.items()}
+    try:
+        return cls(**values)
+    except (InputError, TypeError, ValueError) as exc:
+        raise _SettingError(f"{where or 'settings'}: {exc}") from None
+
+
+def _coerce(tp, value, where: str):
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        return _coerce(next(a for a in args if a is not type(None)), value, where)
+    if dataclasses.is_dataclass(tp):
+        return from_plain(tp, value, where)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise _SettingError(f"{where}: expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise _SettingError(f"{where}: expected {len(args)} values, got {len(value)}")
+        return tuple(_coerce(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise _SettingError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _SettingError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, str) and value.strip().lower() in (".inf", "inf", "+.inf"):
+            return math.inf
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
+            raise _SettingError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise _SettingError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise _SettingError(f"{where}: unsupported setting type {tp}")  # a new field type needs a rule here
+
+
+# ----------------------------------------------------------------------------------------- YAML
+def dump_yaml(settings: Settings) -> str:
+    import yaml
+
+    header = "# threedeg settings (threedeg config): every key is optional; docs/tuning.md says why each default\n"
+    return header + yaml.safe_dump(settings.to_dict(), sort_keys=False, default_flow_style=False, width=100)
+
+
+def load_settings(path: str | Path | None) -> Settings:
+    """The settings of a ``--config`` file (None: the defaults)."""
+    if path is None:
+        return Settings()
+    import yaml
+
+    path = Path(path)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such config file") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(f"{path}: not a regular file")
+    if st.st_size > 1 << 20:
+        raise InputError(f"{path}: a config file of {st.st_size} bytes is not a settings file")
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not UTF-8 text") from None
+    except yaml.YAMLError as exc:
+        raise InputError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    return Settings.from_dict(data, source=str(path))
+
+
+__all__ = ["BuildConfig", "RegistrationStage", "RivalConfig", "SearchConfig", "Settings", "dump_yaml",
+           "load_settings"]
+
+
+def cmd_config() -> int:
+    """``threedeg config``: the full default settings as YAML on stdout."""
+    print(dump_yaml(Settings()), end="")
+    return 0
