@@ -72,17 +72,34 @@ def simulate(
     preview: Path | None = typer.Option(None, help="Write a top-down PNG of map, trajectories and labels."),
     scale: float | None = typer.Option(None, help="Mesh scale to metres (meshes only)."),
     up_axis: str | None = typer.Option(None, "--up-axis", help="Mesh up axis: z (default) or y."),
+    map_style: str = typer.Option("default", "--map-style",
+                                  help="How the map is made: default, voxel-centroid (FAST-LIO / LIO-SAM map "
+                                       "saving), slam (drifting poses, motion blur) or scanned (a .pcd's own "
+                                       "points)."),
+    map_voxel: float | None = typer.Option(None, "--map-voxel",
+                                           help="Map voxel size, m (default 0.1; voxel-centroid and slam 0.2)."),
+    drift: float | None = typer.Option(None, help="slam: largest translation drift per metre travelled (0.03)."),
+    drift_deg: float | None = typer.Option(None, "--drift-deg", help="slam: largest yaw drift, ° per metre (0.1)."),
+    blur: float | None = typer.Option(None, help="slam: share of each sweep's motion left as blur (0.5)."),
+    ghosts: float = typer.Option(0.0, help="People and vehicles in the map (not the queries), per 100 m of route."),
+    unmapped: float = typer.Option(0.0, help="Patches missing from the map, per 100 m of route."),
+    query_offset_m: float | None = typer.Option(None, "--query-offset-m",
+                                                help="Queries up to this far off the mapping route, at random yaw, "
+                                                     "instead of along query traversals."),
+    queries: int | None = typer.Option(None, help="Number of query scans (default: from the route's length)."),
 ):
     """Make a simulated sequence folder: map, map trajectory, query scans with ground truth, labels."""
     _call("threedeg.sim.command", "cmd_simulate", world=world, out=out, seed=seed, lidar=lidar,
-          platform=platform, spacing=spacing, preview=preview, scale=scale, up_axis=up_axis)
+          platform=platform, spacing=spacing, preview=preview, scale=scale, up_axis=up_axis, map_style=map_style,
+          map_voxel=map_voxel, drift=drift, drift_deg=drift_deg, blur=blur, ghosts=ghosts, unmapped=unmapped,
+          query_offset_m=query_offset_m, queries=queries)
 
 
 @app.command()
 def train(
     dirs: list[Path] = typer.Argument(..., help="Sequence folders to train on."),
     out: Path = typer.Option(..., "--out", help="Model folder to write (weights + ONNX + config)."),
-    variant: str = typer.Option("3deg", help="oreos, 3deg or 3deg-eq."),
+    variant: str = typer.Option("3deg-eq", help="oreos, 3deg or 3deg-eq (the shipped model's)."),
     init: str | None = typer.Option(None, help="Fine-tune from a model folder, or 'default' for the shipped one."),
     epochs: int | None = typer.Option(None, help="Stage-1 epochs (default from the config)."),
     val: list[Path] = typer.Option([], "--val", help="Held-out sequence folders for validation."),

@@ -1,4 +1,5 @@
-"""Readers and writers: point clouds, trajectories, sequence folders (bags and dataset adapters later)."""
+"""Readers and writers: point clouds, trajectories, sequence folders; scan sources over folders, datasets and
+bags (``threedeg.io.datasets.open_scan_source``); ``threedeg import`` (``threedeg.io.importer``)."""
 
 from threedeg.io.pointcloud import PointCloud, list_scans, read_points, write_points
 from threedeg.io.sequence import LABELS, Sequence, write_sequence

@@ -3,7 +3,7 @@
 - ``decode_pointcloud2(msg)``: any PointCloud2 field layout (packed or padded points, padded rows,
   big- or little-endian, float32/float64 xyz, intensity, ring, per-point time) through one numpy
   structured dtype built from the message's PointField list — no per-point Python loop.
-- ``BagSource``: the scan-source adapter (``threedeg.io.datasets``) over one PointCloud2 topic.
+- ``BagSource``: the scan-source adapter (``threedeg.io.scan_source``) over one PointCloud2 topic.
 - ``read_poses(bag, spec, ...)``: a ``Trajectory`` from nav_msgs/Odometry, geometry_msgs/PoseStamped,
   PoseWithCovarianceStamped, or TF (tf2_msgs/TFMessage on /tf and /tf_static) for a frame pair,
   chaining static and dynamic transforms along the TF tree.
@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from threedeg.errors import InputError
-from threedeg.io.datasets import Scan, ScanSource
 from threedeg.io.pointcloud import PointCloud
+from threedeg.io.scan_source import Scan, ScanSource
 from threedeg.io.trajectory import Trajectory
 from threedeg.lidar import LidarModel
 
@@ -167,7 +167,10 @@ class Bag:
         self.close()
 
     def close(self) -> None:
-        self.reader.close()
+        try:
+            self.reader.close()
+        except Exception as exc:
+            raise InputError(f"{self.path}: cannot read the bag ({exc.__class__.__name__}: {exc})") from None
 
     @property
     def topics(self) -> dict[str, str]:
@@ -190,7 +193,16 @@ class Bag:
         return sorted({c.topic for c in self.reader.connections if c.msgtype in types})
 
     def messages(self, conns):
-        for conn, t_ns, raw in self.reader.messages(connections=conns):
+        stream = iter(self.reader.messages(connections=conns))
+        while True:
+            # A damaged bag fails here, mid-stream: apsw.CorruptError from a ROS 2 sqlite3 page, rosbags'
+            # ReaderError from an mcap chunk whose CRC does not match, struct errors from a cut ROS 1 record.
+            try:
+                conn, t_ns, raw = next(stream)
+            except StopIteration:
+                return
+            except Exception as exc:
+                raise InputError(f"{self.path}: cannot read the bag ({exc.__class__.__name__}: {exc})") from None
             try:
                 msg = self.reader.deserialize(raw, conn.msgtype)
             except Exception as exc:

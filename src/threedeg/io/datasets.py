@@ -17,44 +17,16 @@ Adapters, told apart by what the path holds:
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from threedeg.errors import InputError
+from threedeg.io.bags import BagSource
 from threedeg.io.pointcloud import SUFFIXES, PointCloud, list_scans, read_points
+from threedeg.io.scan_source import Scan, ScanSource
 from threedeg.io.trajectory import Trajectory, read_trajectory
 from threedeg.lidar import LidarModel
-
-
-@dataclass
-class Scan:
-    index: int
-    timestamp: float  # seconds
-    cloud: PointCloud  # sensor frame
-    pose: np.ndarray | None = None  # T_map_sensor (4, 4) when the source knows it
-
-
-class ScanSource:
-    """Base of every adapter: an iterable of ``Scan`` in time order."""
-
-    path: Path
-    kind: str = "scans"
-
-    def __len__(self) -> int:
-        raise TypeError(f"{self.kind} source has no known length")
-
-    def __iter__(self) -> Iterator[Scan]:
-        raise NotImplementedError
-
-    @property
-    def lidar_hint(self) -> LidarModel | None:
-        return None
-
-    @property
-    def trajectory(self) -> Trajectory | None:
-        return None
 
 
 def _pose_at(traj: Trajectory | None, i: int) -> np.ndarray | None:
@@ -259,8 +231,6 @@ def open_scan_source(path: str | Path, lidar_topic: str | None = None) -> ScanSo
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
     if is_bag(path):
-        from threedeg.io.bags import BagSource
-
         return BagSource(path, lidar_topic=lidar_topic)
     if path.is_file():
         raise InputError(f"{path}: not a bag (.bag, ROS 2 folder) nor a folder of scans")

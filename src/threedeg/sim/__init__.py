@@ -1,6 +1,6 @@
-"""Synthetic subterranean worlds, LiDAR ray casting and simulated sequences (DESIGN.md §3).
+"""Synthetic subterranean worlds, LiDAR ray casting and simulated sequences (docs/design.md, "Sequence folder").
 
-Worlds: procedural presets (``WORLD_PRESETS``: tunnel, mine, corridor, tiny-tunnel, t-junction), mesh files
+Worlds: procedural presets (``WORLD_PRESETS``: tunnel, mine, corridor, tiny-tunnel, t-junction, winding), mesh files
 (.stl .obj .dae .ply), scanned point maps (.pcd, splatted into a surface) and folders of cave tiles composed
 on a grid. Each world is a surface (ray-cast with Embree) and a drift graph (routes and topology labels).
 
@@ -10,6 +10,7 @@ on a grid. Each world is a surface (ray-cast with Embree) and a drift graph (rou
 
 from threedeg.sim.raycast import NO_NOISE, NoiseConfig, Raycaster, ScanCaster, ScanFarm, beam_directions
 from threedeg.sim.sequence import SequenceConfig, simulate_sequence, simulate_world
+from threedeg.sim.shared_data import data_root, shared_world
 from threedeg.sim.worlds import WORLD_PRESETS, World, load_world
 
 __all__ = [
@@ -22,7 +23,9 @@ __all__ = [
     "SequenceConfig",
     "World",
     "beam_directions",
+    "data_root",
     "load_world",
+    "shared_world",
     "simulate_sequence",
     "simulate_world",
 ]

@@ -10,13 +10,24 @@ from threedeg.errors import InputError
 
 def cmd_simulate(world: str, out: Path, seed: int = 0, lidar: str = "vlp16", platform: str = "ground",
                  spacing: float = 1.0, preview: Path | None = None, scale: float | None = None,
-                 up_axis: str | None = None) -> int:
+                 up_axis: str | None = None, map_style: str = "default", map_voxel: float | None = None,
+                 drift: float | None = None, drift_deg: float | None = None, blur: float | None = None,
+                 ghosts: float = 0.0, unmapped: float = 0.0, query_offset_m: float | None = None,
+                 queries: int | None = None) -> int:
+    from threedeg.sim.map_styles import resolve_map_style
     from threedeg.sim.sequence import simulate_sequence
 
     if scale is not None and not scale > 0:
         raise InputError(f"--scale must be positive (got {scale})")
+    style = None
+    if map_style != "default" or any(v is not None for v in (map_voxel, drift, drift_deg, blur)) or ghosts or unmapped:
+        style = resolve_map_style(map_style, voxel_m=map_voxel, drift_m_per_m=drift, drift_deg_per_m=drift_deg,
+                                  blur=blur, ghosts_per_100m=ghosts, unmapped_per_100m=unmapped)
+        if style.name != "slam" and any(v is not None for v in (drift, drift_deg, blur)):
+            raise InputError("--drift, --drift-deg and --blur need --map-style slam")
     path = simulate_sequence(world, Path(out), seed=seed, lidar=lidar, platform=platform, spacing=spacing,
-                             scale=scale, up_axis=up_axis, preview=preview, progress=sys.stderr.isatty())
+                             scale=scale, up_axis=up_axis, preview=preview, progress=sys.stderr.isatty(),
+                             map_style=style, query_offset_m=query_offset_m, queries=queries)
     import json
 
     meta = json.loads((path / "meta.json").read_text())

@@ -25,7 +25,7 @@ import trimesh
 from threedeg.errors import InputError
 from threedeg.sim.network import DriftGraph
 from threedeg.sim.raycast import Raycaster
-from threedeg.sim.worlds import POINT_SUFFIXES, World
+from threedeg.sim.world import POINT_SUFFIXES, World
 
 
 @dataclass(frozen=True)
@@ -75,7 +75,13 @@ def load_surface(path: Path, scale: float | None = None, up_axis: str | None = N
 
         cloud = read_points(path)
         pts = cloud.xyz.astype(np.float64)
-        return splat_points(pts @ R.T * s, scale=splat_scale, intensity=cloud.fields.get("intensity")), "points"
+        pts = pts @ R.T * s
+        mesh = splat_points(pts, scale=splat_scale, intensity=cloud.fields.get("intensity"))
+        # The scanned points themselves, for a map that is them (map_styles: --map-style scanned).
+        mesh.metadata["source_points"] = pts.astype(np.float32)
+        if cloud.fields.get("intensity") is not None:
+            mesh.metadata["source_intensity"] = np.asarray(cloud.fields["intensity"], dtype=np.float32)
+        return mesh, "points"
     try:
         loaded = trimesh.load(str(path), force="mesh", process=False)
     except ImportError as exc:

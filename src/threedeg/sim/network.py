@@ -2,7 +2,7 @@
 
 A ``DriftGraph`` holds nodes (floor-level centre points, metres, Z-up) and straight edges between them;
 a curved drift is a chain of degree-2 nodes. Each edge carries the cross-section of its drift (width,
-wall height, arch rise, roughness). Procedural presets build a graph (then ``mesh.py`` makes its surface);
+wall height, arch rise, roughness). Procedural presets build a graph (then ``surface.py`` makes its surface);
 mesh worlds recover one from free space (``mesh_world.py``). Trajectories and labels read only the graph.
 
 Junctions are nodes of degree ≥ 3, dead ends nodes of degree 1.

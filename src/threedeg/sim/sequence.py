@@ -14,7 +14,7 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -162,22 +162,39 @@ def _perturb(T: np.ndarray, rng: np.random.Generator, sigma_m: float, sigma_deg:
     return out
 
 
-def _check_options(spacing: float, queries: int | None) -> None:
+def _check_options(spacing: float, queries: int | None, query_offset_m: float | None = None) -> None:
     if not (np.isfinite(spacing) and spacing > 0):
         raise InputError(f"--spacing must be a positive number of metres (got {spacing})")
     if queries is not None and queries < 1:  # a sequence folder holds at least one scan
         raise InputError(f"queries must be ≥ 1 (got {queries})")
+    if query_offset_m is not None and not (np.isfinite(query_offset_m) and 0 <= query_offset_m <= 20):
+        raise InputError(f"--query-offset-m must be 0–20 m (got {query_offset_m})")
 
 
 def simulate_world(world: World, out: Path, *, seed: int = 0, lidar: str | LidarModel = "vlp16",
                    platform: str = "ground", spacing: float = 1.0, preview: Path | None = None,
                    queries: int | None = None, progress: bool = False,
-                   config: SequenceConfig = SequenceConfig()) -> Path:
+                   config: SequenceConfig = SequenceConfig(), map_style=None,
+                   query_offset_m: float | None = None) -> Path:
+    """``map_style`` (a name or ``map_styles.MapStyle``; None: default) picks how the map is made and
+    ``query_offset_m`` places the queries up to that far off the mapping route at random yaw instead of along
+    query traversals (threedeg.sim.map_styles)."""
     lid = resolve_lidar(lidar)
     plat = resolve_platform(platform)
     other = PLATFORMS["aerial" if plat.name == "ground" else "ground"]
-    _check_options(spacing, queries)
+    _check_options(spacing, queries, query_offset_m)
     _check_out(Path(out))
+    style = None
+    if map_style is not None:
+        from threedeg.sim.map_styles import resolve_map_style
+
+        style = resolve_map_style(map_style)
+        if style.is_default:  # today's accumulation, at another voxel size if one was given
+            if style.voxel_m is not None:
+                config = replace(config, map_voxel_m=style.voxel_m)
+            style = None
+        else:
+            config = replace(config, map_scan_step_m=style.step)
     preset = WORLD_PRESETS.get(world.name) if world.kind == "preset" else None
     map_step = config.map_scan_step_m or (preset.map_scan_step_m if preset else 1.0)
     query_step = config.query_step_m or (preset.query_step_m if preset else 2.0)
@@ -203,13 +220,23 @@ def simulate_world(world: World, out: Path, *, seed: int = 0, lidar: str | Lidar
         places = places[_thin_places(map_poses[places, :3, 3], 0.5 * spacing)]
 
         # Query traversals: poses first (cheap), scans after the map.
-        n_trav = len(config.queries)
+        n_trav = len(config.queries) if query_offset_m is None else 0
         # Asked for a number of queries: shared out over the traversals, each spread along the whole route.
-        shares = None if queries is None else [queries // n_trav + (i < queries % n_trav) for i in range(n_trav)]
+        shares = None if queries is None or not n_trav else [queries // n_trav + (i < queries % n_trav) for i in range(n_trav)]
         q_poses, q_times, q_meta = [], [], []
         t_next = float(map_t[-1]) + 10.0
         n_done = 0
-        for qi, spec in enumerate(config.queries):
+        if query_offset_m is not None:
+            from threedeg.sim.map_styles import offset_query_poses
+
+            n_q = queries if queries is not None else max(1, int(2 * route_len / query_step))
+            T, t, off = offset_query_poses(raycaster, route, plat, np.random.default_rng(
+                np.random.SeedSequence([seed, 6])), n_q, float(query_offset_m), map_poses[places], t_next)
+            q_meta.append({"name": "offset", "platform": plat.name, "max_offset_m": float(query_offset_m),
+                           "first_scan": 0, "scans": len(T), "off_trajectory_m": np.round(off, 3).tolist()})
+            q_poses.append(T)
+            q_times.append(t)
+        for qi, spec in enumerate(config.queries[:n_trav]):
             if shares is not None and shares[qi] == 0:
                 continue
             step = query_step if shares is None else max(0.2, route_len / (shares[qi] + 1))
@@ -239,7 +266,15 @@ def simulate_world(world: World, out: Path, *, seed: int = 0, lidar: str | Lidar
         farm = ScanFarm(world.mesh, lid, config.noise, albedo_seed=seed, workers=workers, batch=config.batch)
         vmap = VoxelMap(config.map_voxel_m)
         chunk = max(config.batch * workers * 4, 32)
-        for start in range(0, len(map_poses), chunk):
+        style_info, drift = {}, None
+        if style is not None:
+            from threedeg.sim.map_styles import build_styled_map, drift_of
+
+            drift = drift_of(style, seed, map_poses)
+            advance = None if bar is None else (lambda n: bar[0].advance(bar[1], n))
+            map_cloud, style_info = build_styled_map(style, world, farm, map_poses, map_t, seed, floor_z, route_len,
+                                                     (config.map_pose_noise_m, config.map_pose_noise_deg), advance)
+        for start in range(0, len(map_poses) if style is None else 0, chunk):
             idx = range(start, min(start + chunk, len(map_poses)))
             scans = farm.scans(map_poses[idx.start:idx.stop], [(seed, 1, i) for i in idx], map_noise)
             for i, sc in zip(idx, scans):
@@ -248,7 +283,8 @@ def simulate_world(world: World, out: Path, *, seed: int = 0, lidar: str | Lidar
                 vmap.add(sc.xyz.astype(np.float64) @ T_slam[:3, :3].T + T_slam[:3, 3], sc.fields["intensity"])
             if bar is not None:
                 bar[0].advance(bar[1], len(idx))
-        map_cloud = vmap.cloud()
+        if style is None:
+            map_cloud = vmap.cloud()
         scans = []
         for start in range(0, len(scan_poses), chunk):
             idx = range(start, min(start + chunk, len(scan_poses)))
@@ -263,6 +299,11 @@ def simulate_world(world: World, out: Path, *, seed: int = 0, lidar: str | Lidar
             farm.close()
     labels = label_positions(world.graph, scan_poses[:, :3, 3], config.labels)
     place_labels = label_positions(world.graph, map_poses[places, :3, 3], config.labels)
+    place_poses, truth_files = map_poses[places], None
+    if drift is not None:  # written in the drifted map's frame, as the SLAM has them; the truth beside
+        truth_files = {"map_trajectory_truth.tum": (place_poses, map_t[places]),
+                       "scans_truth.tum": (scan_poses, scan_times)}
+        place_poses, scan_poses = drift.apply(place_poses), drift.apply(scan_poses)
     meta = {
         "world": world.name, "world_kind": world.kind, "seed": int(seed), "lidar": lid.to_dict(),
         "platform": plat.name, "generator": GENERATOR, "spacing_m": float(spacing),
@@ -275,8 +316,10 @@ def simulate_world(world: World, out: Path, *, seed: int = 0, lidar: str | Lidar
         "queries": q_meta, "label_counts": {k: labels.count(k) for k in ("straight", "junction", "turn")},
         "world_info": world.info,
     }
-    _write_atomically(out, map_cloud, map_poses[places], map_t[places], scans, scan_poses, scan_times,
-                      labels, place_labels, meta, preview, world)
+    if style is not None:
+        meta["map"].update(voxel_m=style.voxel, style={**style.to_dict(), **style_info})
+    _write_atomically(out, map_cloud, place_poses, map_t[places], scans, scan_poses, scan_times,
+                      labels, place_labels, meta, preview, world, truth_files)
     return Path(out)
 
 
@@ -304,7 +347,7 @@ def _check_out(out: Path) -> None:
 
 
 def _write_atomically(out: Path, map_cloud, map_poses, map_times, scans, scan_poses, scan_times, labels,
-                      place_labels, meta, preview, world) -> None:
+                      place_labels, meta, preview, world, extra_trajectories: dict | None = None) -> None:
     out = Path(out)
     _check_out(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -314,6 +357,10 @@ def _write_atomically(out: Path, map_cloud, map_poses, map_times, scans, scan_po
                        map_timestamps=map_times, scan_timestamps=scan_times)
         (tmp / "map_labels.csv").write_text(
             "place,label\n" + "".join(f"{i},{lab}\n" for i, lab in enumerate(place_labels)))
+        for name, (poses, times) in (extra_trajectories or {}).items():
+            from threedeg.io.trajectory import write_tum
+
+            write_tum(tmp / name, poses, times)
         if preview is not None:
             from threedeg.sim.preview import draw_preview
 
@@ -331,12 +378,19 @@ def _write_atomically(out: Path, map_cloud, map_poses, map_times, scans, scan_po
 def simulate_sequence(world: str | Path, out: Path, *, seed: int = 0, lidar: str | LidarModel = "vlp16",
                       platform: str = "ground", spacing: float = 1.0, scale: float | None = None,
                       up_axis: str | None = None, preview: Path | None = None, queries: int | None = None,
-                      progress: bool = False, config: SequenceConfig = SequenceConfig()) -> Path:
-    """Simulate a sequence folder from a preset name or a mesh/point-map file (see the module docstring)."""
+                      progress: bool = False, config: SequenceConfig = SequenceConfig(), map_style=None,
+                      query_offset_m: float | None = None) -> Path:
+    """Simulate a sequence folder from a preset name or a mesh/point-map file (see the module docstring;
+    ``map_style`` and ``query_offset_m``: threedeg.sim.map_styles)."""
     resolve_lidar(lidar)  # fail on bad options before building a world
     resolve_platform(platform)
-    _check_options(spacing, queries)
+    _check_options(spacing, queries, query_offset_m)
     _check_out(Path(out))
+    if map_style is not None:
+        from threedeg.sim.map_styles import resolve_map_style
+
+        map_style = resolve_map_style(map_style)
     w = load_world(world, seed=seed, scale=scale, up_axis=up_axis)
     return simulate_world(w, Path(out), seed=seed, lidar=lidar, platform=platform, spacing=spacing,
-                          preview=preview, queries=queries, progress=progress, config=config)
+                          preview=preview, queries=queries, progress=progress, config=config, map_style=map_style,
+                          query_offset_m=query_offset_m)

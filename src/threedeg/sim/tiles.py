@@ -21,7 +21,7 @@ import trimesh
 
 from threedeg.errors import InputError
 from threedeg.sim.mesh_world import MeshWorldConfig, drift_mask, load_surface, world_from_mesh
-from threedeg.sim.worlds import World
+from threedeg.sim.world import World
 
 SIDES = ((1, 0), (0, 1), (-1, 0), (0, -1))  # +x, +y, −x, −y
 

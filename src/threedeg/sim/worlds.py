@@ -22,22 +22,12 @@ import trimesh
 
 from threedeg.errors import InputError
 from threedeg.sim import network as net
+from threedeg.sim.mesh_world import world_from_file
 from threedeg.sim.network import DriftGraph, DriftStyle, GrowthConfig
 from threedeg.sim.props import PropConfig, make_props
 from threedeg.sim.surface import SurfaceConfig, build_surface
-
-MESH_SUFFIXES = (".stl", ".obj", ".dae", ".ply", ".off", ".glb", ".gltf")
-POINT_SUFFIXES = (".pcd",)
-
-
-@dataclass
-class World:
-    name: str
-    kind: str  # "preset", "mesh" or "points"
-    mesh: trimesh.Trimesh
-    graph: DriftGraph
-    info: dict = field(default_factory=dict)
-    max_route_m: float | None = None  # mesh worlds: how much of the network one mapping run covers
+from threedeg.sim.tiles import world_from_tiles
+from threedeg.sim.world import MESH_SUFFIXES, POINT_SUFFIXES, World
 
 
 @dataclass(frozen=True)
@@ -136,12 +126,8 @@ def load_world(world: str | Path, seed: int = 0, scale: float | None = None, up_
     path = Path(key)
     suffix = path.suffix.lower()
     if path.is_dir():
-        from threedeg.sim.tiles import world_from_tiles
-
         return world_from_tiles(path, seed=seed, scale=scale, up_axis=up_axis)
     if suffix in MESH_SUFFIXES + POINT_SUFFIXES:
-        from threedeg.sim.mesh_world import world_from_file
-
         return world_from_file(path, scale=scale, up_axis=up_axis)
     if path.exists():
         raise InputError(f"{path}: unknown world file type '{suffix}' "

@@ -49,7 +49,7 @@ def model_card(mcfg: ModelConfig, cfg: TrainConfig, train_dirs, val_dirs, result
     return "\n".join(lines) + "\n"
 
 
-def run_training(dirs, out: Path, variant: str = "3deg", init=None, epochs=None, val=(), device="auto", seed=0,
+def run_training(dirs, out: Path, variant: str = "3deg-eq", init=None, epochs=None, val=(), device="auto", seed=0,
                  resume=False, config: TrainConfig | None = None, cols: int = 360, progress: bool = True,
                  note: str = "", log=print, cache_dir: Path | None = None, oreos_out: Path | None = None) -> dict:
     """The body of cmd_train, with the training config exposed for scripts and tests."""
@@ -133,7 +133,7 @@ def run_training(dirs, out: Path, variant: str = "3deg", init=None, epochs=None,
     return result
 
 
-def cmd_train(dirs, out, variant="3deg", init=None, epochs=None, val=(), device="auto", seed=0,
+def cmd_train(dirs, out, variant="3deg-eq", init=None, epochs=None, val=(), device="auto", seed=0,
               resume=False, classifier_only=False, no_return_prob: float = 0.0) -> int:
     try:
         import torch  # noqa: F401

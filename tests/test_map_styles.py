@@ -1,0 +1,147 @@
+"""threedeg.sim.map_styles: voxel-centroid and SLAM-style maps, ghosts, offset queries on ramps; the default
+style unchanged."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from threedeg.errors import InputError
+from threedeg.geometry import yaw_of
+from threedeg.io.sequence import Sequence
+from threedeg.io.trajectory import read_trajectory
+from threedeg.lidar import PRESETS, LidarModel
+from threedeg.sim import simulate_sequence
+from threedeg.sim.map_styles import DriftField, resolve_map_style, voxel_centroids
+from threedeg.sim.sequence import _voxel_keys
+
+FAST_LIDAR = LidarModel("vlp16-fast", 16, -15.0, 15.0, 450, 0.3, 100.0, PRESETS["vlp16"].elevations_deg)
+# sha256 over `sha256sum` lines of every file of `threedeg simulate tiny-tunnel --seed 0`, recorded before map
+# styles were added (commit 0c86dff). A change to the default simulation changes it.
+DEFAULT_FINGERPRINT = "b026d2a3d9ff9669dd6f40c081c0c1ed646c5a4ec4fec59cb51259ba3e470310"
+
+
+def _fingerprint(root: Path) -> str:
+    lines = sorted((f"./{p.relative_to(root).as_posix()}", hashlib.sha256(p.read_bytes()).hexdigest())
+                   for p in root.rglob("*") if p.is_file())
+    return hashlib.sha256("".join(f"{h}  {name}\n" for name, h in lines).encode()).hexdigest()
+
+
+def test_default_style_is_bit_identical_to_before(tmp_path):
+    out = simulate_sequence("tiny-tunnel", tmp_path / "seq", seed=0, map_style="default")
+    assert _fingerprint(out) == DEFAULT_FINGERPRINT
+
+
+def test_voxel_centroids_one_point_per_voxel_at_its_centroid():
+    rng = np.random.default_rng(0)
+    xyz = rng.uniform(-2, 2, (5000, 3))
+    inten = rng.uniform(0, 255, 5000)
+    cloud = voxel_centroids(xyz, inten, 0.5)
+    keys = _voxel_keys(xyz, 0.5)
+    uniq, inv = np.unique(keys, return_inverse=True)
+    assert len(cloud) == len(uniq) == len(np.unique(_voxel_keys(cloud.xyz.astype(np.float64), 0.5)))
+    for k in rng.choice(len(uniq), 20, replace=False):
+        members = inv == k
+        j = int(np.nonzero(_voxel_keys(cloud.xyz.astype(np.float64), 0.5) == uniq[k])[0][0])
+        assert np.allclose(cloud.xyz[j], xyz[members].mean(axis=0), atol=1e-5)
+        assert np.isclose(cloud.fields["intensity"][j], inten[members].mean(), atol=1e-3)
+
+
+def test_drift_field_is_bounded_by_its_rate_along_the_route():
+    s = np.linspace(0, 120, 241)
+    route = np.column_stack([s, 10 * np.sin(s / 20), 0.05 * s])
+    field = DriftField(3, route, 0.04, 0.2)
+    shift, yaw = field.at(route)
+    step = np.linalg.norm(np.diff(route, axis=0), axis=1)
+    rate_t = np.linalg.norm(np.diff(shift[:, :2], axis=0), axis=1) / step
+    rate_yaw = np.degrees(np.abs(np.diff(yaw))) / step
+    assert rate_t.max() == pytest.approx(0.04, rel=1e-6) and rate_yaw.max() == pytest.approx(0.2, rel=1e-6)
+    assert np.allclose(shift[0], 0) and yaw[0] == pytest.approx(0)
+    assert np.linalg.norm(shift[-1]) > 0.1  # it drifts, not just wobbles in place
+
+
+def test_slam_map_trajectory_is_the_drifted_estimate_and_queries_are_in_its_frame(tmp_path):
+    out = simulate_sequence("t-junction", tmp_path / "slam", seed=5, lidar=FAST_LIDAR, spacing=2.0, queries=6,
+                            map_style=resolve_map_style("slam", drift_m_per_m=0.05, drift_deg_per_m=0.2),
+                            query_offset_m=2.0)
+    meta = json.loads((out / "meta.json").read_text())
+    route_m = meta["map"]["route_length_m"]
+    est, truth = read_trajectory(out / "map_trajectory.tum").poses, read_trajectory(out / "map_trajectory_truth.tum").poses
+    shift = np.linalg.norm(est[:, :3, 3] - truth[:, :3, 3], axis=1)
+    dyaw = np.degrees(np.abs(np.angle(np.exp(1j * (np.array([yaw_of(T) for T in est])
+                                                   - np.array([yaw_of(T) for T in truth]))))))
+    assert shift[0] < 1e-6 and dyaw[0] < 1e-6  # the SLAM's origin is the first pose
+    assert 0.02 < shift.max() <= 0.05 * route_m * 1.01 + 1e-9
+    assert 0.02 < dyaw.max() <= 0.2 * route_m * 1.01
+    assert shift.max() <= meta["map"]["style"]["drift"]["max_shift_m"] + 1e-3
+    # A query's truth is in the drifted map's frame: its scan lies on the map there, better than at the true pose.
+    seq = Sequence.open(out)
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(seq.map.xyz)
+    world = read_trajectory(out / "scans_truth.tum").poses
+    on_map, off_map = [], []
+    for i in range(len(seq)):
+        p = seq.scan(i).xyz.astype(np.float64)
+        p = p[np.linalg.norm(p, axis=1) < 12]
+        for T, acc in ((seq.scan_poses.poses[i], on_map), (world[i], off_map)):
+            acc.append(np.median(tree.query(p @ T[:3, :3].T + T[:3, 3])[0]))
+    assert np.median(on_map) < 0.12 and np.median(on_map) < np.median(off_map)
+
+
+def test_ghosts_are_in_the_map_not_in_the_queries(tmp_path):
+    kw = dict(seed=2, lidar=FAST_LIDAR, spacing=2.0, queries=4)
+    plain = simulate_sequence("t-junction", tmp_path / "plain", map_style="voxel-centroid", **kw)
+    haunted = simulate_sequence("t-junction", tmp_path / "ghosts",
+                                map_style=resolve_map_style("voxel-centroid", ghosts_per_100m=10.0), **kw)
+    for a, b in zip(sorted((plain / "scans").iterdir()), sorted((haunted / "scans").iterdir())):
+        assert a.read_bytes() == b.read_bytes()
+    ghosts = json.loads((haunted / "meta.json").read_text())["map"]["style"]["ghosts"]
+    assert ghosts
+    from scipy.spatial import cKDTree
+
+    a, b = Sequence.open(plain).map.xyz, Sequence.open(haunted).map.xyz
+    new = b[cKDTree(a).query(b)[0] > 0.3]  # map points with nothing of the plain map near them
+    assert len(new) >= 20
+    # ... lie on the ghosts' paths (start point swept along the heading for the duration).
+    near = np.zeros(len(new), dtype=bool)
+    for g in ghosts:
+        start = np.array(g["start"])
+        d = np.array([np.cos(np.radians(g["heading_deg"])), np.sin(np.radians(g["heading_deg"])), 0.0])
+        t = np.clip((new - start) @ d, 0, g["speed_mps"] * g["duration_s"])
+        near |= np.linalg.norm((new - start - t[:, None] * d)[:, :2], axis=1) < max(g["size_m"][:2]) + 0.5
+    assert near.mean() > 0.9
+    assert len(np.unique(_voxel_keys(b.astype(np.float64), 0.2))) >= 0.999 * len(b)  # one point per voxel
+
+
+def test_ground_queries_pitch_with_a_ramp(tmp_path):
+    box = trimesh.creation.box(extents=(40.0, 5.0, 3.0))
+    box.apply_translation([20.0, 0.0, 1.5])
+    box.invert()  # faces inwards: the sensor is inside
+    angle = np.radians(15.0)
+    box.apply_transform(trimesh.transformations.rotation_matrix(-angle, [0, 1, 0]))  # rises along +x
+    path = tmp_path / "ramp.ply"
+    box.export(path)
+    out = simulate_sequence(path, tmp_path / "seq", seed=1, lidar=FAST_LIDAR, spacing=2.0, queries=8,
+                            map_style="voxel-centroid", query_offset_m=1.0)
+    seq = Sequence.open(out)
+    for T in seq.scan_poses.poses:
+        # The floor's normal in the sensor frame: tilted like the floor, whatever the yaw.
+        up_in_body = T[:3, :3].T @ np.array([-np.sin(angle), 0.0, np.cos(angle)])
+        assert np.degrees(np.arccos(np.clip(up_in_body[2], -1, 1))) < 3.5
+
+
+def test_bad_map_style_options_are_one_line_errors():
+    with pytest.raises(InputError):
+        resolve_map_style("lio-sam")
+    with pytest.raises(InputError):
+        resolve_map_style("voxel-centroid", voxel_m=0.0)
+    with pytest.raises(InputError):
+        resolve_map_style("default", ghosts_per_100m=2.0)
+    with pytest.raises(InputError):
+        resolve_map_style("slam", blur=1.5)
