@@ -4,7 +4,7 @@
 
 q of every scan and map place is computed once with the model's exported descriptor (onnxruntime, 1 thread);
 heads are then fitted on it with threedeg.train.classifier.fit_classifier (class-balanced batches, label
-smoothing, multi-class hinge) and scored on the held-out worlds' scans (threedeg.train.recipe.VAL_WORLDS).
+smoothing, multi-class hinge) and scored on the held-out worlds' scans (VAL_WORLDS of benchmarks/recipe.py).
 Printed: the model's own classifier; the re-fit on the descriptor's training worlds alone and with the
 classifier's extra worlds (recipe.CLASSIFIER_WORLDS), each over several seeds (mean ± std of macro recall,
 per class, per world) with confusion matrices; each --also folder added on its own; with --sweep, a
@@ -27,6 +27,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np
+from recipe import CLASSIFIER_SKIP, CLASSIFIER_WORLDS, TRAIN_WORLDS, VAL_WORLDS
 
 from threedeg.model.config import CLASSES
 from threedeg.model.runtime import DescriptorModel
@@ -38,7 +39,6 @@ from threedeg.train.classifier import (
     scores_summary,
 )
 from threedeg.train.data import load_sequence_images
-from threedeg.train.recipe import CLASSIFIER_SKIP, CLASSIFIER_WORLDS, TRAIN_WORLDS, VAL_WORLDS
 
 
 def fit_and_score(train, val, cfg: ClassifierFitConfig, seeds) -> dict:

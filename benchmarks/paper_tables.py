@@ -6,7 +6,7 @@
 
 Table II (3DEG paper: yaw error before refinement, pose error after it, classifier recall on Maps A, B, C)
 — three worlds in the paper's roles:
-  * Map A: a world the model was trained on (the shipped model's recipe, threedeg.train.recipe, trains on
+  * Map A: a world the model was trained on (the shipped model's recipe, benchmarks/recipe.py, trains on
     the *mapping* traversal of "tunnel" seed 0); we evaluate on its *query* traversals (other lateral
     offsets, reversed heading), i.e. "train on part of A, evaluate on the rest";
   * Map B: the same kind of world with a layout never trained on ("mine", seed 5 — a validation world);
@@ -40,11 +40,11 @@ from threedeg.evaluate.resources import current_rss_mib, peak_rss_mib, reset_pea
 from threedeg.evaluate.runner import CandidateRefiner, iter_queries, run_method
 from threedeg.evaluate.summary import summarize
 
-SHARED = Path(os.environ.get("THREEDEG_SHARED", "/work/shared")) / "data"
-FULL_WORLDS = {"A": ("tunnel", 0), "B": ("mine", 5), "C": (str(SHARED / "mines/gm-kum/GM-KUM.stl"), 0)}
+# A world is a preset name or a path in the shared data folder (threedeg.sim.data_root: --data-root, $THREEDEG_DATA).
+FULL_WORLDS = {"A": ("tunnel", 0), "B": ("mine", 5), "C": ("mines/gm-kum/GM-KUM.stl", 0)}
 QUICK_WORLDS = {"A": ("tiny-tunnel", 0), "B": ("tiny-tunnel", 9), "C": ("t-junction", 3)}
 
-# The paper's figures, as quoted in the project's issues and DESIGN.md (arXiv 2210.07285): only what we have.
+# The paper's figures, as quoted in the project's issues and docs/design.md (arXiv 2210.07285): only what we have.
 PAPER_TABLE_II = {
     "yaw_mae_deg": "14.7–17.4 (Maps A–C)",
     "classifier_recall": "89–92 %",
@@ -52,7 +52,7 @@ PAPER_TABLE_II = {
 PAPER_TABLE_III = {
     "3DEG (paper)": {"time": "1.1–1.3 s", "memory": "5 GB VRAM", "note": "per re-localization, GPU"},
 }
-# Measured on real mine maps (DESIGN.md §1: 2 cores, no initial guess, success < 0.5 m and < 5°).
+# Measured on real mine maps (docs/design.md, "The pipeline": 2 cores, no initial guess, success < 0.5 m and < 5°).
 REFERENCE_TABLE_III = {
     "KISS-Matcher": {"time": "1.3–7 s", "success": "7–28 %"},
     "FPFH + RANSAC": {"time": "1.3–7 s", "success": "7–28 %"},
@@ -281,6 +281,8 @@ def render_table_iii(rows) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="tiny worlds in the roles of Maps A/B/C")
+    ap.add_argument("--data-root", type=Path, default=None,
+                    help="shared data folder holding Map C's mesh (default: $THREEDEG_DATA, else ../shared/data)")
     ap.add_argument("--cache", type=Path, default=Path(os.environ.get("THREEDEG_BENCH_CACHE", "/tmp/threedeg-bench")),
                     help="where simulated sequence folders are kept between runs")
     ap.add_argument("--model", action="append", default=[], metavar="LABEL=DIR",
@@ -304,7 +306,10 @@ def main(argv=None) -> int:
         models[label] = Path(d) if d else Path(label)
     if not models:
         models = {"shipped": None}
-    worlds = QUICK_WORLDS if a.quick else FULL_WORLDS
+    from threedeg.sim import shared_world
+
+    worlds = {role: (shared_world(world, a.data_root), seed)
+              for role, (world, seed) in (QUICK_WORLDS if a.quick else FULL_WORLDS).items()}
     a.cache.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     a_eval = None

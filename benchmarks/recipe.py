@@ -1,10 +1,16 @@
 """The recipe of the shipped default model: which simulated worlds train it, which check it.
 
-    python -m threedeg.train.recipe data DATA_DIR          # simulate the worlds (skips existing folders)
-    python -m threedeg.train.recipe train DATA_DIR OUT --variant 3deg-eq   # then re-fits its classifier
-    python -m threedeg.train.recipe classifier DATA_DIR MODEL_DIR --out OUT   # re-fit the classifier alone
-    python -m threedeg.train.recipe finetune DATA_DIR MODEL_DIR OUT   # stage 2 again from a model, then re-fit
+    python benchmarks/recipe.py data DATA_DIR          # simulate the worlds (skips existing folders)
+    python benchmarks/recipe.py train DATA_DIR OUT --variant 3deg-eq   # then re-fits its classifier
+    python benchmarks/recipe.py classifier DATA_DIR MODEL_DIR --out OUT   # re-fit the classifier alone
+    python benchmarks/recipe.py finetune DATA_DIR MODEL_DIR OUT   # stage 2 again from a model, then re-fit
         # (--epochs N first continues stage 1 from the model: hard negatives, lr --lr, new triplets by --seed)
+    python benchmarks/recipe.py ship MODEL_DIR --why WHY.md   # make a trained model the package's default
+
+DATA_DIR receives the simulated sequence folders. The meshes, point maps and cave tiles some worlds are made from
+are read from the shared data folder: `--data-root DIR`, else $THREEDEG_DATA, else ../shared/data beside the
+checkout (threedeg.sim.data_root). A developer's script, not a `threedeg` command: it needs that shared data,
+which users do not have, and `ship` writes into the package; `threedeg train` is the users' training command.
 
 The shipped model is, in order: `train --variant 3deg-eq --epochs 8 --epochs-stage2 3 --triplets 4096` (21 min of
 epochs on 2 cores); `finetune` of that (5 stage-2 epochs at lr 1e-4); `finetune --epochs 10 --epochs-stage2 0
@@ -32,9 +38,9 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
-SHARED = Path("/work/shared/data")
 TRAIN_WORLDS: list[tuple[str, str, int]] = [  # (folder name, world, seed)
     ("tunnel-0", "tunnel", 0),
     ("mine-0", "mine", 0),
@@ -46,36 +52,38 @@ TRAIN_WORLDS: list[tuple[str, str, int]] = [  # (folder name, world, seed)
     # Not the room-and-pillar mine (pittsburgh): benchmarks/bench_aliasing.py measures false accepts on it as a
     # world the model has never seen, and the shipped model was trained without it.
 ]
+# A world is a preset name or a path inside the shared data folder (threedeg.sim.data_root).
 VAL_WORLDS: list[tuple[str, str, int]] = [
     ("val-tunnel-5", "tunnel", 5),
     ("val-mine-5", "mine", 5),
     ("val-tiny-tunnel-9", "tiny-tunnel", 9),
-    ("val-gm-kum-0", str(SHARED / "mines/gm-kum/GM-KUM.stl"), 0),
+    ("val-gm-kum-0", "mines/gm-kum/GM-KUM.stl", 0),
 ]
 # Blind worlds: never trained on, and their misses not studied (GM-KUM's were, to find the no-return augmentation,
 # so it stopped being blind then). benchmarks/bench_learning.py scores them apart, not pooled with VAL_WORLDS.
 # Jinchuan is a scanned point map (a surface splatted from its points); an earlier experiment tried it as classifier
 # data and left it out (the comment below CLASSIFIER_WORLDS).
 BLIND_WORLDS: list[tuple[str, str, int]] = [
-    ("blind-jinchuan-0", str(SHARED / "mines/jinchuan/2025-04-21-11-04-46.pcd"), 0),
+    ("blind-jinchuan-0", "mines/jinchuan/2025-04-21-11-04-46.pcd", 0),
 ]
 # Extra worlds for the classifier re-fit (threedeg.train.classifier) and, with `finetune --with-classifier-worlds`,
 # for the descriptor too (the shipped model's last steps), as (name, world, seed, scale, up axis):
 # worlds composed of the DARPA SubT cave tiles (real rock surfaces, junction/turn geometry; the tiles' scale and
-# Y-up axes from /work/shared/data/README.md). On the frozen q of the shipped 3deg-eq model they raised held-out
-# macro recall from 0.840 ± 0.014 to 0.882 ± 0.005 (3 seeds; GM-KUM 0.54 → 0.64), benchmarks/bench_classifier.py.
+# Y-up axes from the shared data folder's README.md). On the frozen q of the shipped 3deg-eq model they raised
+# held-out macro recall from 0.840 ± 0.014 to 0.882 ± 0.005 (3 seeds; GM-KUM 0.54 → 0.64),
+# benchmarks/bench_classifier.py.
 CLASSIFIER_WORLDS: list[tuple[str, str, int, float | None, str | None]] = [
-    ("cave-a-0", str(SHARED / "tiles/subt-cave/type_a"), 0, 0.191, "y"),
-    ("cave-b-0", str(SHARED / "tiles/subt-cave/type_b"), 0, 0.311, "y"),
-    ("cave-a-1", str(SHARED / "tiles/subt-cave/type_a"), 1, 0.191, "y"),
+    ("cave-a-0", "tiles/subt-cave/type_a", 0, 0.191, "y"),
+    ("cave-b-0", "tiles/subt-cave/type_b", 0, 0.311, "y"),
+    ("cave-a-1", "tiles/subt-cave/type_a", 1, 0.191, "y"),
     # More layouts of the same sources (new seeds), for the classifier only: scored on the same ten leave-one-world-
     # out folds (the worlds above and TRAIN_WORLDS, each left out in turn, held-out worlds untouched), the shipped
     # model's re-fit went from CV macro recall 0.820 to 0.843 with seven of them (cave-a-2, cave-b-1, tunnel-1,
     # mine-1, corridor-1, tiny-tunnel-2, t-junction-2) and 0.846 with all thirteen.
-    ("cave-a-2", str(SHARED / "tiles/subt-cave/type_a"), 2, 0.191, "y"),
-    ("cave-a-3", str(SHARED / "tiles/subt-cave/type_a"), 3, 0.191, "y"),
-    ("cave-b-1", str(SHARED / "tiles/subt-cave/type_b"), 1, 0.311, "y"),
-    ("cave-b-2", str(SHARED / "tiles/subt-cave/type_b"), 2, 0.311, "y"),
+    ("cave-a-2", "tiles/subt-cave/type_a", 2, 0.191, "y"),
+    ("cave-a-3", "tiles/subt-cave/type_a", 3, 0.191, "y"),
+    ("cave-b-1", "tiles/subt-cave/type_b", 1, 0.311, "y"),
+    ("cave-b-2", "tiles/subt-cave/type_b", 2, 0.311, "y"),
     ("tunnel-1", "tunnel", 1, None, None),
     ("tunnel-2", "tunnel", 2, None, None),
     ("mine-1", "mine", 1, None, None),
@@ -105,21 +113,24 @@ def classifier_train_dirs(data: Path) -> list[Path]:
     return [data / n for n in names if (data / n / "meta.json").exists()]
 
 
-def simulate_all(data: Path, worlds, log=print) -> list[Path]:
+def simulate_all(data: Path, worlds, log=print, data_root: Path | None = None) -> list[Path]:
+    """Simulate each world into data/<name> (folders already there are kept); worlds whose source file is
+    missing from the shared data folder are skipped with a line."""
     from threedeg.errors import InputError
-    from threedeg.sim import simulate_sequence
+    from threedeg.sim import WORLD_PRESETS, shared_world, simulate_sequence
 
     out = []
     for name, world, seed, *mesh in worlds:
         scale, up_axis = mesh if mesh else (None, None)
         folder = data / name
         if not (folder / "meta.json").exists():
-            if world.startswith("/") and not Path(world).exists():
-                log(f"skip {name}: {world} not found")
+            source = shared_world(world, data_root)
+            if world not in WORLD_PRESETS and not Path(source).exists():
+                log(f"skip {name}: {source} not found (--data-root or $THREEDEG_DATA)")
                 continue
             t0 = time.perf_counter()
             try:
-                simulate_sequence(world, folder, seed=seed, scale=scale, up_axis=up_axis)
+                simulate_sequence(source, folder, seed=seed, scale=scale, up_axis=up_axis)
             except InputError as exc:  # a world the simulator cannot use (yet): leave it out, say so
                 log(f"skip {name}: {exc}")
                 continue
@@ -134,35 +145,30 @@ def ship(model_dir: Path, why: str) -> Path:
     import json
     import shutil
 
+    from threedeg.io.outputs import staged_dir
     from threedeg.model.export import write_manifest
     from threedeg.model.runtime import DEFAULT_MODEL_DIR, DescriptorModel
 
     DescriptorModel.load(model_dir)  # refuse a broken source
-    tmp = DEFAULT_MODEL_DIR.with_name(".default.new")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    for f in model_dir.iterdir():
-        if f.is_file() and f.name not in ("config.json", "MODEL_CARD.md"):
-            shutil.copy2(f, tmp / f.name)
-    card = (model_dir / "MODEL_CARD.md").read_text()
-    title, _, rest = card.partition("\n")
-    (tmp / "MODEL_CARD.md").write_text(f"{title}\n\n{why.strip()}\n{rest}")
-    write_manifest(tmp, json.loads((model_dir / "config.json").read_text()))
-    DescriptorModel.load(tmp)
-    old = DEFAULT_MODEL_DIR.with_name(".default.old")
-    shutil.rmtree(old, ignore_errors=True)
-    if DEFAULT_MODEL_DIR.exists():
-        DEFAULT_MODEL_DIR.rename(old)
-    tmp.rename(DEFAULT_MODEL_DIR)
-    shutil.rmtree(old, ignore_errors=True)
+    with staged_dir(DEFAULT_MODEL_DIR) as tmp:
+        for f in model_dir.iterdir():
+            if f.is_file() and f.name not in ("config.json", "MODEL_CARD.md"):
+                shutil.copy2(f, tmp / f.name)
+        card = (model_dir / "MODEL_CARD.md").read_text()
+        title, _, rest = card.partition("\n")
+        (tmp / "MODEL_CARD.md").write_text(f"{title}\n\n{why.strip()}\n{rest}")
+        write_manifest(tmp, json.loads((model_dir / "config.json").read_text()))
+        DescriptorModel.load(tmp)
     return DEFAULT_MODEL_DIR
 
 
-def main(argv=None):
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
     d = sub.add_parser("data")
     d.add_argument("data", type=Path)
+    d.add_argument("--data-root", type=Path, default=None,
+                   help="shared meshes, point maps and tiles (default: $THREEDEG_DATA, else ../shared/data)")
     t = sub.add_parser("train")
     t.add_argument("data", type=Path)
     t.add_argument("out", type=Path)
@@ -209,65 +215,86 @@ def main(argv=None):
     sh = sub.add_parser("ship", help="copy a trained model folder into the package as the default")
     sh.add_argument("model", type=Path)
     sh.add_argument("--why", type=Path, required=True, help="Markdown: why this variant ships (measured)")
-    a = ap.parse_args(argv)
-    if a.cmd == "ship":
-        ship(a.model, a.why.read_text())
-        return 0
-    if a.cmd == "data":
-        simulate_all(a.data, TRAIN_WORLDS + VAL_WORLDS + CLASSIFIER_WORLDS + BLIND_WORLDS)
-        return 0
-    from dataclasses import replace
+    return ap
 
-    train = [a.data / n for n, _, _ in TRAIN_WORLDS if (a.data / n / "meta.json").exists()]
-    val = [a.data / n for n, _, _ in VAL_WORLDS if (a.data / n / "meta.json").exists()]
-    if a.cmd == "classifier":
-        from threedeg.errors import InputError
-        from threedeg.train.classifier import ClassifierFitConfig, refit_classifier
 
-        over = {"steps": a.steps, "hidden": a.hidden, "seed": a.seed, "yaw_rolls": a.yaw_rolls}
-        ccfg = replace(ClassifierFitConfig(), **{k: v for k, v in over.items() if v is not None})
-        try:
-            refit_classifier(a.model, classifier_train_dirs(a.data), a.out or a.model, val, ccfg, cache_dir=a.cache)
-        except InputError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
-        return 0
+def _present(data: Path, worlds) -> list[Path]:
+    """The folders of `worlds` that `recipe data` has simulated into `data`."""
+    return [data / n for n, *_ in worlds if (data / n / "meta.json").exists()]
 
+
+def _cmd_ship(a) -> int:
+    ship(a.model, a.why.read_text())
+    return 0
+
+
+def _cmd_data(a) -> int:
+    simulate_all(a.data, TRAIN_WORLDS + VAL_WORLDS + CLASSIFIER_WORLDS + BLIND_WORLDS, data_root=a.data_root)
+    return 0
+
+
+def _cmd_classifier(a) -> int:
+    from threedeg.errors import InputError
+    from threedeg.train.classifier import ClassifierFitConfig, refit_classifier
+
+    over = {"steps": a.steps, "hidden": a.hidden, "seed": a.seed, "yaw_rolls": a.yaw_rolls}
+    ccfg = replace(ClassifierFitConfig(), **{k: v for k, v in over.items() if v is not None})
+    try:
+        refit_classifier(a.model, classifier_train_dirs(a.data), a.out or a.model, _present(a.data, VAL_WORLDS),
+                         ccfg, cache_dir=a.cache)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _finetune_config(a):
+    """The TrainConfig of `finetune`: continued training (hard negatives throughout) with the given overrides."""
+    from threedeg.train.loop import TrainConfig
+
+    cfg = replace(TrainConfig(), epochs=a.epochs, lr=a.lr, epochs_stage2=a.epochs_stage2, lr_stage2=a.lr_stage2,
+                  hard_after=0.0, **({"threads": a.threads} if a.threads else {}),
+                  **({"triplets_per_epoch": a.triplets} if a.triplets else {}),
+                  **({"cls_weight": a.cls_weight} if a.cls_weight is not None else {}))
+    if a.no_return_prob is not None:
+        cfg = replace(cfg, sampling=replace(cfg.sampling, no_return_prob=a.no_return_prob))
+    return cfg
+
+
+def _cmd_finetune(a) -> int:
+    from threedeg.model.export import load_model_folder
+    from threedeg.train.classifier import ClassifierFitConfig, refit_classifier
+    from threedeg.train.command import run_training
+
+    variant = load_model_folder(a.model)[1].variant
+    if a.epochs < 0 or a.epochs_stage2 < 0 or a.epochs + a.epochs_stage2 == 0:
+        print("error: finetune: --epochs and --epochs-stage2 must be ≥ 0, not both 0", file=sys.stderr)
+        return 2
+    cfg = _finetune_config(a)
+    steps = ([f"{a.epochs} stage-1 epochs at lr {a.lr:g}"] if a.epochs else []) + \
+        ([f"{a.epochs_stage2} stage-2 epochs at lr {a.lr_stage2:g}"] if a.epochs_stage2 else [])
+    train = classifier_train_dirs(a.data) if a.with_classifier_worlds else _present(a.data, TRAIN_WORLDS)
+    val = _present(a.data, VAL_WORLDS)
+    # The model's folder name, not its path: the card ships, the developer's folders do not.
+    run_training(train, a.out, variant, init=a.model, val=val, config=cfg, progress=False, cache_dir=a.cache,
+                 seed=a.seed, note=f"Fine-tuned from `{a.model.name}`: {' then '.join(steps)} "
+                                   f"({cfg.triplets_per_epoch} triplets each, sampling seed {a.seed}"
+                                   + (f", anchors holed with blocks of no return at p {a.no_return_prob:g}"
+                                      if a.no_return_prob else "") + ").")
+    refit_classifier(a.out, classifier_train_dirs(a.data), a.out, val, ClassifierFitConfig(), cache_dir=a.cache)
+    return 0
+
+
+def _cmd_train(a) -> int:
     from threedeg.train.command import run_training
     from threedeg.train.loop import TrainConfig
 
-    if a.cmd == "finetune":
-        from threedeg.model.export import load_model_folder
-        from threedeg.train.classifier import ClassifierFitConfig, refit_classifier
-
-        variant = load_model_folder(a.model)[1].variant
-        if a.epochs < 0 or a.epochs_stage2 < 0 or a.epochs + a.epochs_stage2 == 0:
-            print("error: finetune: --epochs and --epochs-stage2 must be ≥ 0, not both 0", file=sys.stderr)
-            return 2
-        cfg = replace(TrainConfig(), epochs=a.epochs, lr=a.lr, epochs_stage2=a.epochs_stage2, lr_stage2=a.lr_stage2,
-                      hard_after=0.0, **({"threads": a.threads} if a.threads else {}),
-                      **({"triplets_per_epoch": a.triplets} if a.triplets else {}),
-                      **({"cls_weight": a.cls_weight} if a.cls_weight is not None else {}))
-        if a.no_return_prob is not None:
-            cfg = replace(cfg, sampling=replace(cfg.sampling, no_return_prob=a.no_return_prob))
-        steps = ([f"{a.epochs} stage-1 epochs at lr {a.lr:g}"] if a.epochs else []) + \
-            ([f"{a.epochs_stage2} stage-2 epochs at lr {a.lr_stage2:g}"] if a.epochs_stage2 else [])
-        if a.with_classifier_worlds:
-            train = classifier_train_dirs(a.data)
-        run_training(train, a.out, variant, init=a.model, val=val, config=cfg, progress=False, cache_dir=a.cache,
-                     seed=a.seed, note=f"Fine-tuned from {a.model}: {' then '.join(steps)} "
-                                       f"({cfg.triplets_per_epoch} triplets each, sampling seed {a.seed}"
-                                       + (f", anchors holed with blocks of no return at p {a.no_return_prob:g}"
-                                          if a.no_return_prob else "") + ").")
-        refit_classifier(a.out, classifier_train_dirs(a.data), a.out, val, ClassifierFitConfig(), cache_dir=a.cache)
-        return 0
-
-    cfg = TrainConfig()
     over = {"epochs": a.epochs, "epochs_stage2": a.epochs_stage2, "triplets_per_epoch": a.triplets,
             "yaw_weight": a.yaw_weight, "threads": a.threads}
-    cfg = replace(cfg, **{k: v for k, v in over.items() if v is not None})
-    run_training(train, a.out, a.variant, val=val, config=cfg, progress=False, note=a.note,
-                 cache_dir=a.cache, oreos_out=a.oreos_out, resume=a.resume)
+    cfg = replace(TrainConfig(), **{k: v for k, v in over.items() if v is not None})
+    val = _present(a.data, VAL_WORLDS)
+    run_training(_present(a.data, TRAIN_WORLDS), a.out, a.variant, val=val, config=cfg, progress=False,
+                 note=a.note, cache_dir=a.cache, oreos_out=a.oreos_out, resume=a.resume)
     if a.variant != "oreos" and not a.no_classifier_refit:
         # Stage 2 gives the classifier only a few dozen optimiser steps (768 triplets / 32 per batch × 2 epochs
         # for the shipped model: macro recall 0.723); the re-fit on frozen q gives it thousands (0.877).
@@ -275,6 +302,15 @@ def main(argv=None):
 
         refit_classifier(a.out, classifier_train_dirs(a.data), a.out, val, ClassifierFitConfig(), cache_dir=a.cache)
     return 0
+
+
+COMMANDS = {"ship": _cmd_ship, "data": _cmd_data, "classifier": _cmd_classifier, "finetune": _cmd_finetune,
+            "train": _cmd_train}
+
+
+def main(argv=None) -> int:
+    a = _parser().parse_args(argv)
+    return COMMANDS[a.cmd](a)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ recipe: class-balanced resampling, label smoothing and the multi-class hinge ove
 weights.safetensors change; descriptor.onnx (and yaw_head.onnx) are copied byte for byte, so place
 descriptors, and databases' places, stay the same.
 
-    python -m threedeg.train.recipe classifier DATA MODEL_DIR --out OUT_DIR
+    python benchmarks/recipe.py classifier DATA MODEL_DIR --out OUT_DIR
 """
 
 from __future__ import annotations
