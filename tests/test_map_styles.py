@@ -136,6 +136,26 @@ def test_ground_queries_pitch_with_a_ramp(tmp_path):
         assert np.degrees(np.arccos(np.clip(up_in_body[2], -1, 1))) < 3.5
 
 
+def test_scanned_style_keeps_the_scanned_points_as_the_map(tmp_path):
+    from threedeg.io.pointcloud import PointCloud, write_points
+    from threedeg.sim.network import DriftStyle, t_junction
+    from threedeg.sim.surface import build_surface
+
+    g = t_junction(np.random.default_rng(2), DriftStyle(roughness_m=(0.05, 0.05)), main_m=32.0, branch_m=16.0)
+    pts, _ = trimesh.sample.sample_surface_even(build_surface(g, seed=2), 60000, radius=0.08, seed=0)
+    pts = np.asarray(pts, dtype=np.float32)
+    inten = np.linspace(0, 255, len(pts), dtype=np.float32)
+    path = tmp_path / "scan_map.pcd"
+    write_points(path, PointCloud(pts, {"intensity": inten}))
+    out = simulate_sequence(path, tmp_path / "seq", seed=0, lidar=FAST_LIDAR, spacing=2.0, queries=3,
+                            map_style="scanned", query_offset_m=1.0)
+    seq = Sequence.open(out)
+    assert np.array_equal(seq.map.xyz, pts) and np.array_equal(seq.map.fields["intensity"], inten)
+    assert len(seq) == 3 and all(len(seq.scan(i)) > 1000 for i in range(3))  # rendered from the splats
+    with pytest.raises(InputError, match="point-map"):
+        simulate_sequence("t-junction", tmp_path / "bad", seed=0, lidar=FAST_LIDAR, map_style="scanned")
+
+
 def test_bad_map_style_options_are_one_line_errors():
     with pytest.raises(InputError):
         resolve_map_style("lio-sam")
