@@ -1,4 +1,4 @@
-"""Range projection: the corrected equations of DESIGN.md §1, checked against geometry."""
+"""Range projection: the corrected equations of docs/design.md ("The equations"), checked against geometry."""
 
 import numpy as np
 import pytest

@@ -1,5 +1,5 @@
-"""The fast projection (in-place, vectorised steps) gives bit for bit what the plain formulas of DESIGN.md §1 give;
-so does the faster floor_height."""
+"""The fast projection (in-place, vectorised steps) gives bit for bit what the plain formulas of docs/design.md
+("The equations") give; so does the faster floor_height."""
 
 import numpy as np
 import pytest

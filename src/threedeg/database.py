@@ -1,5 +1,6 @@
 """The place database: descriptors, poses and class probabilities of every map place, an index over q,
-and the map prepared for registration (DESIGN.md §1, §3). Built once per map; loaded by ``locate``/``run``.
+and the map prepared for registration (docs/design.md, "Database folder"). Built once per map; loaded by
+``locate``/``run``.
 
 On disk a database is a folder of plain arrays and JSON; loading runs no code (``allow_pickle=False``):
 

@@ -1,7 +1,7 @@
 """LiDAR sensor models: beam elevations (or a uniform vertical FOV), columns, range limits.
 
 ``--lidar`` everywhere takes a preset name (``vlp16`` …) or a JSON/YAML file with the fields of
-``LidarModel`` (DESIGN.md §3). Preset figures are taken from the makers' data sheets.
+``LidarModel`` (docs/design.md, "LiDAR file"). Preset figures are taken from the makers' data sheets.
 """
 
 from __future__ import annotations

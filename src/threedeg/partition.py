@@ -1,4 +1,4 @@
-"""Map + trajectory → submaps in local frames (DESIGN.md §1, "partition").
+"""Map + trajectory → submaps in local frames (docs/design.md, "The pipeline").
 
 For each trajectory pose p_i = (R_i, t_i): crop the map to a radius around t_i (cells of points), move the
 crop into the pose's frame with the inverse transform m_local = R_iᵀ (m − t_i), and keep what a sensor
@@ -321,7 +321,8 @@ class MapPartitioner:
         return out
 
     def _local_crop(self, pose: np.ndarray):
-        """The crop around ``pose`` in its local frame, m_local = Rᵀ (m − t) (DESIGN.md §1), as float32 rows
+        """The crop around ``pose`` in its local frame, m_local = Rᵀ (m − t) (docs/design.md, "The equations"), as
+        float32 rows
         (x, y, z), with each point's level voxel: level after level, each in its cells' storage order.
 
         Every step is per point and in the float32 arithmetic of geometry.to_local, so gathering all levels

@@ -1,4 +1,4 @@
-"""Point cloud → spherical range image, with the corrected equations of DESIGN.md §1.
+"""Point cloud → spherical range image, with the corrected equations (docs/design.md, "The equations").
 
     yaw   = atan2(y, x)              pitch = asin(z / r)            r = ‖p‖
     u     = ⌊½ (1 − yaw/π) · W⌋ mod W

@@ -1,4 +1,5 @@
-"""Refinement: register a scan against the prepared map, seeded by T0, coarse to fine (DESIGN.md §1, "refine").
+"""Refinement: register a scan against the prepared map, seeded by T0, coarse to fine (docs/design.md,
+"The pipeline").
 
 small_gicp's "preprocess once, align many": the map is voxel-downsampled once, with normals, covariances,
 a k-d tree and Gaussian voxel maps at a few resolutions (``PreparedMap``, built when the database is
@@ -93,7 +94,7 @@ class VerificationConfig:
 
 @dataclass(frozen=True)
 class PaperRefineConfig:
-    """The refinement of the authors' later code (LTU-RAI/FRAME, DESIGN.md §1): per query, a 10 m crop of
+    """The refinement of the authors' later code (LTU-RAI/FRAME): per query, a 10 m crop of
     the map around the match, 0.75 m voxels, GICP with 3 m correspondences, then VGICP with 1 m. Kept for
     the benchmark's comparison; the target is rebuilt for every query, as there."""
 

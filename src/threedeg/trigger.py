@@ -1,4 +1,4 @@
-"""Event trigger over a stream of scans (DESIGN.md §1): when to spend a re-localization.
+"""Event trigger over a stream of scans (docs/design.md, "The pipeline"): when to spend a re-localization.
 
 3DEG re-localizes at junctions, where the classifier says "junction": a place that is distinctive (unlike a
 straight corridor) and where a robot most often loses track. The classifier's junction probability is

@@ -5,7 +5,7 @@
 
 Every method's candidates then go through the *same* refinement and verification as the engine
 (``threedeg.refine``, see ``threedeg.evaluate.runner``), so the comparison is about choosing the place and
-the yaw, which is the hard part (DESIGN.md §1).
+the yaw, which is the hard part (docs/design.md, "The pipeline").
 
 * ``NetworkMethod`` — our descriptor network (``oreos``, ``3deg`` or ``3deg-eq`` model folder) through
   ``threedeg.model.runtime``: submaps → range images → q, w; a k-d tree over q; yaw from the model.

@@ -1,6 +1,6 @@
 """Evaluation metrics as pure numpy functions (no engine, no I/O), so that tests can check them by hand.
 
-Conventions (DESIGN.md §3): a pose is ``T_map_sensor``; a *place* is a pose of the map trajectory.
+Conventions (docs/design.md, "Poses"): a pose is ``T_map_sensor``; a *place* is a pose of the map trajectory.
 
 * Recall@k: a query is a hit at k when one of its first k retrieved places lies within ``HIT_RADIUS_M``
   (3 m, the paper's positive threshold) of the query's true position. Recall@k is the fraction of
@@ -14,8 +14,8 @@ Conventions (DESIGN.md §3): a pose is ``T_map_sensor``; a *place* is a pose of 
   difference wrapped into [−180°, 180°), so 179° vs −179° is 2°, not 358°.
 * Pose error after refinement: translation ‖t_est − t_true‖ and the geodesic rotation angle
   ∠(R_estᵀ R_true) ∈ [0°, 180°].
-* Success: the result was accepted and its error is under 0.5 m and 5° (DESIGN.md §1). A false accept is
-  an accepted result that is not a success.
+* Success: the result was accepted and its error is under 0.5 m and 5° (docs/design.md, "The pipeline"). A
+  false accept is an accepted result that is not a success.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Per-query records → the figures of ``threedeg evaluate`` (DESIGN.md §3 fields plus extras).
+"""Per-query records → the figures of ``threedeg evaluate`` (docs/design.md, "evaluate --json", plus extras).
 
 Which queries each figure uses (so that a figure never silently mixes populations):
 

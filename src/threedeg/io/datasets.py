@@ -9,7 +9,7 @@
 Adapters, told apart by what the path holds:
     FolderSource    a plain folder of PCD/PLY/BIN/NPY scans, optionally with one ``*.tum`` trajectory
                     (or ``poses.txt``, TUM or KITTI rows; one line per scan, same order) beside them
-    SequenceSource  a sequence folder (DESIGN.md §3): scans/ + scans.tum + meta.json
+    SequenceSource  a sequence folder (docs/design.md, "Sequence folder"): scans/ + scans.tum + meta.json
     KittiSource     the KITTI odometry layout: velodyne/*.bin + poses.txt (camera frame) + calib.txt (Tr)
     BagSource       a ROS 1 ``.bag`` or a ROS 2 bag folder (sqlite3 or mcap), through ``threedeg.io.bags``
 """
@@ -116,7 +116,7 @@ class FolderSource(_FileListSource):
 
 
 class SequenceSource(_FileListSource):
-    """A sequence folder (DESIGN.md §3); the LiDAR is the one meta.json records."""
+    """A sequence folder (docs/design.md, "Sequence folder"); the LiDAR is the one meta.json records."""
 
     kind = "sequence"
 

@@ -1,4 +1,4 @@
-"""``threedeg import``: a bag or a dataset folder → a sequence folder (DESIGN.md §3).
+"""``threedeg import``: a bag or a dataset folder → a sequence folder (docs/design.md, "Sequence folder").
 
     threedeg import BAG --out DIR [--lidar-topic T] [--pose-topic P[:PARENT:CHILD]] [--map MAP] [--labels CSV]
                     [--lidar LIDAR]

@@ -1,4 +1,4 @@
-"""The sequence folder of DESIGN.md §3, read and written as one object.
+"""The sequence folder (docs/design.md, "Sequence folder"), read and written as one object.
 
     DIR/map.pcd  DIR/map_trajectory.tum  DIR/scans/NNNNNN.pcd  DIR/scans.tum  DIR/labels.csv  DIR/meta.json
 """

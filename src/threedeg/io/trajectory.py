@@ -2,7 +2,7 @@
 column count, plus plain positions (``x y z`` or ``t x y z``), which carry no heading.
 
 A ``Trajectory`` holds poses ``T_map_sensor`` (N, 4, 4) and timestamps; ``has_orientation`` is False
-for positions-only files, in which case the poses use the map's axes (DESIGN.md §1).
+for positions-only files, in which case the poses use the map's axes (docs/design.md, "The equations").
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Losses of DESIGN.md §1 (PyTorch), in their corrected forms."""
+"""The losses of docs/design.md, "The equations" (PyTorch), in their corrected forms."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Place-recognition figures from descriptors (numpy only; used by validation and the benchmark).
 
 A query is a hit at k when one of its k nearest places in q lies within 3 m of its true position
-(DESIGN.md §3, `evaluate`). The yaw error is measured before any refinement, on the true nearest place
+(docs/design.md, "evaluate --json"). The yaw error is measured before any refinement, on the true nearest place
 (so every variant is scored on the same pairs, independent of retrieval) and on top-1 hits.
 """
 

@@ -1,6 +1,6 @@
 """The descriptor, yaw-head and classifier networks (PyTorch; training and export only).
 
-Variants (DESIGN.md §1 and issue 9):
+Variants (docs/design.md, "The equations"):
 - ``oreos``: conv stack → flatten → two FC → (q, w), q L2-normalised; yaw head on (w_query, w_candidate).
 - ``3deg``: the same plus the classifier on q (straight / junction / turn).
 - ``3deg-eq``: circular padding along azimuth and no stride or pooling along it, so the conv stack is

@@ -1,4 +1,5 @@
-"""A whole simulated sequence (DESIGN.md §3): a SLAM-like map, its trajectory, query traversals, labels.
+"""A whole simulated sequence (docs/design.md, "Sequence folder"): a SLAM-like map, its trajectory, query
+traversals, labels.
 
 The map is built the way a SLAM map is: scans ray-cast along a mapping traversal that covers every drift,
 moved into the map frame with (optionally) slightly wrong poses, accumulated and voxel-filtered (centroid

@@ -1,6 +1,7 @@
 """Re-fit the classifier (q → straight / junction / turn) of a trained model on frozen descriptors.
 
-The classifier is a small head on q (two FC layers, DESIGN.md §1). In the full training it is fitted in stage 2
+The classifier is a small head on q (two FC layers; docs/design.md, "The equations"). In the full training it is
+fitted in stage 2
 for two short epochs beside the descriptor's own losses; on the shipped 3deg-eq model that left its macro
 recall at 0.723 on the held-out worlds, with junction recall 0.41 and junction recall on the *training* worlds
 as low as 0.13 (tunnel-0): the head was under-trained, not short of information in q. Here q is computed

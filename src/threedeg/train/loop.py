@@ -1,4 +1,5 @@
-"""The training procedure (DESIGN.md §1): stage 1 (place + yaw, no classifier), stage 2 (fine-tuning with
+"""The training procedure (docs/design.md, "The equations"): stage 1 (place + yaw, no classifier), stage 2
+(fine-tuning with
 the classifier on class-balanced resampled anchors, label smoothing). Adam, fixed seeds, validation
 recall@1 and yaw error each epoch, safetensors checkpoints with resume, CPU or CUDA, DDP under torchrun.
 """

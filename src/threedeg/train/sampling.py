@@ -1,4 +1,4 @@
-"""Triplets with yaw augmentation (DESIGN.md §1, "sampling").
+"""Triplets with yaw augmentation (docs/design.md, "The equations").
 
 Anchors are scans; positives lie within 3 m of the anchor (submaps of the map first — the situation at query
 time — or other scans); negatives lie beyond 3 m ("easy", any distance, or "hard", 3–6 m). Each image is

@@ -98,7 +98,7 @@ def _label(xy, heading_change, junctions):
 
 
 def make_synthetic_sequence(out: Path, seed: int = 0, length: float = 60.0, lidar="vlp16") -> Path:
-    """Write a sequence folder (DESIGN.md §3) of a procedural tunnel; a few seconds for 60 m."""
+    """Write a sequence folder (docs/design.md, "Sequence folder") of a procedural tunnel; a few seconds for 60 m."""
     rng = np.random.default_rng(seed + 1000)
     lid = resolve_lidar(lidar)
     points, paths, junctions = tunnel_world(seed, length)
