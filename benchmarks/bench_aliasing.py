@@ -11,7 +11,7 @@ builds the place database with the shipped model and locates every query scan wi
     false accept     accepted, but more than 0.5 m or 5° off (the failure this benchmark is about)
     not localized    rejected by the engine's verification
 
-Worlds: ``pittsburgh`` — the NIOSH-style room-and-pillar mine (/work/shared/data/mines/pittsburgh, 252 × 327 m
+Worlds: ``pittsburgh`` — the NIOSH-style room-and-pillar mine (mines/pittsburgh in the shared data folder, 252 × 327 m
 of identical pillars and 4-way junctions: aliasing); ``straight`` — a generated 300 m straight box corridor
 (4 m × 3 m, no features: translation along the axis is unobservable, degeneracy).
 
@@ -43,7 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
-PITTSBURGH = Path("/work/shared/data/mines/pittsburgh/pittsburgh_mine.dae")
+# In the shared data folder (threedeg.sim.data_root: --data-root, else $THREEDEG_DATA, else ../shared/data).
+PITTSBURGH = "mines/pittsburgh/pittsburgh_mine.dae"
 OK_M, OK_DEG = 0.5, 5.0
 # Extra gates tried on the accepted poses: (signal, keep if ≥ or <, thresholds).
 GATES = [("fitness", "≥", (0.8, 0.9, 0.93, 0.95)), ("rmse", "<", (0.04, 0.035, 0.03)),
@@ -67,13 +68,16 @@ def straight_corridor(path: Path, length_m: float = 300.0, width_m: float = 4.0,
     return path
 
 
-def simulate(world: str, work: Path, queries: int, seed: int) -> Path:
-    from threedeg.sim import simulate_sequence
+def simulate(world: str, work: Path, queries: int, seed: int, data_root: Path | None = None) -> Path:
+    from threedeg.sim import shared_world, simulate_sequence
 
     out = work / world
     if (out / "meta.json").exists():
         return out
-    source = PITTSBURGH if world == "pittsburgh" else straight_corridor(work / "straight.ply")
+    if world == "pittsburgh":
+        source = Path(shared_world(PITTSBURGH, data_root))
+    else:
+        source = straight_corridor(work / "straight.ply")
     if not source.exists():
         raise SystemExit(f"{source}: not found")
     return simulate_sequence(source, out, seed=seed, spacing=2.0, queries=queries)
@@ -115,14 +119,15 @@ def ambiguity(reloc, obs, res, top_k: int, others: int = 5) -> float:
     return rival / max(res.fitness, 1e-9)
 
 
-def run_world(world: str, work: Path, queries: int, top_k: int, seed: int) -> tuple[dict, list[dict]]:
+def run_world(world: str, work: Path, queries: int, top_k: int, seed: int, data_root: Path | None = None
+              ) -> tuple[dict, list[dict]]:
     from threedeg.database import PlaceDatabase
     from threedeg.io.sequence import Sequence
     from threedeg.refine import prepare_scan, relative_pose_error
     from threedeg.relocalize import Relocalizer
 
     t0 = time.perf_counter()
-    seq = Sequence.open(simulate(world, work, queries, seed), need_map=True, need_poses=True)
+    seq = Sequence.open(simulate(world, work, queries, seed, data_root), need_map=True, need_poses=True)
     t_sim = time.perf_counter() - t0
     db = PlaceDatabase.build(seq.map.xyz, seq.map_trajectory, lidar=seq.lidar)
     reloc = Relocalizer(db)
@@ -186,6 +191,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, default=Path("/tmp/threedeg-aliasing"))
     ap.add_argument("--worlds", default="pittsburgh,straight")
+    ap.add_argument("--data-root", type=Path, default=None, help="shared data folder holding the pittsburgh mesh")
     ap.add_argument("--queries", type=int, default=200)
     ap.add_argument("--top-k", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
@@ -200,7 +206,7 @@ def main(argv=None) -> int:
         return 0
     report, all_rows = {}, []
     for world in args.worlds.split(","):
-        report[world], rows = run_world(world, args.work, args.queries, args.top_k, args.seed)
+        report[world], rows = run_world(world, args.work, args.queries, args.top_k, args.seed, args.data_root)
         all_rows += rows
     report["all"] = summarize(all_rows)
     if args.rows:
