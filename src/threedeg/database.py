@@ -37,8 +37,8 @@ from threedeg import __version__
 from threedeg.errors import InputError
 from threedeg.io.atomic import replace_dir
 from threedeg.io.trajectory import Trajectory
-from threedeg.lidar import LidarModel, resolve_lidar
-from threedeg.model.runtime import sha256_file
+from threedeg.lidar import MAX_COLUMNS, MAX_RANGE_M, LidarModel, resolve_lidar
+from threedeg.model.runtime import integer_in, number_in, sha256_file
 from threedeg.partition import MapPartitioner, PartitionConfig
 from threedeg.refine import PreparedMap, RefineConfig
 
@@ -314,7 +314,7 @@ class PlaceDatabase:
         if not isinstance(header, dict) or header.get("format") != FORMAT:
             raise InputError(f"{header_path}: not a threedeg place database")
         version = header.get("format_version")
-        if version != FORMAT_VERSION:
+        if type(version) is not int or version != FORMAT_VERSION:
             raise InputError(f"{path}: database format version {version}, this threedeg reads version "
                              f"{FORMAT_VERSION}: rebuild it with 'threedeg build-db'")
         db_lidar = LidarModel.from_dict(header.get("lidar"), source=f"{header_path} (lidar)")
@@ -333,43 +333,134 @@ class PlaceDatabase:
         meta = header.get("meta", {})
         if not isinstance(meta, dict):
             raise InputError(f"{header_path}: 'meta' must be a mapping")
-        arrays = {}
-        for name in _ARRAYS:
-            fname = f"{name}.npy"
-            if fname not in files:
-                arrays[name] = None
-                continue
-            fpath = path / fname
-            if not fpath.is_file():
-                raise InputError(f"{fpath}: missing")
-            if sha256_file(fpath) != files[fname]:
-                raise InputError(f"{fpath}: checksum does not match database.json (file changed or damaged)")
-            try:
-                arrays[name] = np.load(fpath, allow_pickle=False)
-            except (ValueError, OSError) as exc:
-                raise InputError(f"{fpath}: not a plain .npy array ({exc})") from None
-        for name in ("poses", "place_ids", "q", "w", "map_points"):
-            if arrays[name] is None:
-                raise InputError(f"{path}: {name}.npy is missing from database.json")
-        n = len(arrays["poses"])
-        if arrays["poses"].shape[1:] != (4, 4) or any(
-                arrays[k] is not None and len(arrays[k]) != n
-                for k in ("place_ids", "q", "w", "classes", "floor_heights")):
-            raise InputError(f"{path}: the arrays disagree on the number of places")
-        mhead = header.get("model") or {}
-        model_dir = path / str(mhead.get("folder", "model"))
-        if model is None:
-            if not model_dir.is_dir():
-                raise InputError(f"{model_dir}: the database's model folder is missing")
-            if model_identity(model_dir) != mhead.get("config_sha256"):
-                raise InputError(f"{model_dir}: the model is not the one the database was built with")
-            model = load_model(model_dir)
-        else:
-            if model_identity(model_folder(model)) != mhead.get("config_sha256"):
-                raise InputError(f"{path}: built with another model than {model_folder(model)}")
-            model_dir = model_folder(model)
+        arrays = _read_arrays(path, files)
+        model, model_dir = _database_model(path, header.get("model"), model)
+        # Checksums only say the files are the ones database.json lists, not that they agree with it or with
+        # the model (a buggy writer, or a stranger who re-hashed them): every array is checked, vectorised.
+        _check_arrays(arrays, header.get("places"), model, path)
+        check_fov(db_lidar, model, config.min_fov_overlap)
         return cls(arrays["poses"], arrays["place_ids"], arrays["q"], arrays["w"], arrays["classes"],
                    arrays["map_points"], db_lidar, model, model_dir, meta, config, arrays["floor_heights"])
+
+
+# Place ids are lines of the map trajectory; evaluate makes a pose table indexed by them, so they are bounded.
+MAX_PLACE_ID = 10 ** 7
+# Map and place coordinates beyond 1000 km are no mine's: registration's voxel grids overflow int64 near 1e19.
+MAX_COORD_M = 1e6
+# dtype of every array as save writes it (build makes them so).
+_DTYPES = {"poses": np.float64, "place_ids": np.int64, "q": np.float32, "w": np.float32, "classes": np.float32,
+           "map_points": np.float32, "floor_heights": np.float32}
+
+
+def _check_arrays(arrays: dict, places, model, path: Path) -> None:
+    """InputError naming the file and the problem unless every array is what save writes for ``model``:
+    dtype, shape (N places, the model's q and w sizes and classes), finite values, rigid poses, place ids
+    increasing within [0, MAX_PLACE_ID), class probabilities, an (M ≥ 1, 3) finite map."""
+    def bad(name, problem):
+        return InputError(f"{path / (name + '.npy')}: {problem}")
+
+    for name, arr in arrays.items():
+        if arr is not None and arr.dtype != _DTYPES[name]:
+            raise bad(name, f"{arr.dtype} array, a database stores {np.dtype(_DTYPES[name])}")
+    poses = arrays["poses"]
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) == 0:
+        raise bad("poses", f"shape {poses.shape}, expected (places ≥ 1, 4, 4)")
+    n = len(poses)
+    if type(places) is not int or places != n:
+        raise InputError(f"{path / 'database.json'}: 'places' is {places!r}, poses.npy holds {n}")
+    want = {"place_ids": (n,), "q": (n, model.q_dim), "w": (n, *model.w_shape), "floor_heights": (n,)}
+    classes = arrays["classes"]
+    if getattr(model, "has_classifier", False):
+        if classes is None:
+            raise InputError(f"{path}: the model has a classifier but database.json lists no classes.npy")
+        want["classes"] = (n, len(model.classes))
+    elif classes is not None:
+        raise bad("classes", "present, but the database's model has no classifier")
+    for name, shape in want.items():
+        arr = arrays[name]
+        if arr is not None and arr.shape != shape:
+            raise bad(name, f"shape {arr.shape}, expected {shape} for {n} places and the database's model")
+    if not np.isfinite(poses).all():
+        raise bad("poses", "NaN or infinite values")
+    if np.abs(poses[:, :3, 3]).max() > MAX_COORD_M:
+        raise bad("poses", f"places farther than {MAX_COORD_M:g} m from the map origin")
+    rot = poses[:, :3, :3]
+    gram = np.einsum("nji,njk->nik", rot, rot) - np.eye(3)
+    if (np.abs(poses[:, 3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-9 or np.abs(gram).max() > 1e-4
+            or (np.linalg.det(rot) <= 0).any()):
+        raise bad("poses", "not rigid transforms (rotation and translation over a last row 0 0 0 1)")
+    ids = arrays["place_ids"]
+    if ids.min() < 0 or ids.max() >= MAX_PLACE_ID:
+        raise bad("place_ids", f"place ids {ids.min()}…{ids.max()} outside [0, {MAX_PLACE_ID:.0e})")
+    if n > 1 and (np.diff(ids) <= 0).any():
+        raise bad("place_ids", "place ids not strictly increasing (repeated or out of order)")
+    q = arrays["q"]
+    if not np.isfinite(q).all():
+        raise bad("q", "NaN or infinite values")
+    if (np.abs(np.einsum("ij,ij->i", q, q, dtype=np.float64) - 1.0) > 2e-3).any():
+        raise bad("q", "descriptors are not unit vectors")
+    if not np.isfinite(arrays["w"]).all():
+        raise bad("w", "NaN or infinite values")
+    if classes is not None and (not ((classes >= 0) & (classes <= 1)).all()  # NaN fails too
+                                or (np.abs(classes.sum(axis=1, dtype=np.float64) - 1.0) > 1e-3).any()):
+        raise bad("classes", "not class probabilities (each in [0, 1], summing to 1 per place)")
+    heights = arrays["floor_heights"]
+    if heights is not None and np.isinf(heights).any():
+        raise bad("floor_heights", "infinite (NaN marks an unknown height)")
+    pts = arrays["map_points"]
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
+        raise bad("map_points", f"shape {pts.shape}, expected (points ≥ 1, 3)")
+    if not np.isfinite(pts).all():
+        raise bad("map_points", "NaN or infinite values")
+    if max(-float(pts.min()), float(pts.max())) > MAX_COORD_M:
+        raise bad("map_points", f"points farther than {MAX_COORD_M:g} m from the map origin")
+
+
+def _read_arrays(path: Path, files: dict) -> dict:
+    """Every array database.json lists, its checksum checked, read without running code (None: not listed)."""
+    arrays = {}
+    for name in _ARRAYS:
+        fname = f"{name}.npy"
+        if fname not in files:
+            arrays[name] = None
+            continue
+        fpath = path / fname
+        if not fpath.is_file():
+            raise InputError(f"{fpath}: missing")
+        if sha256_file(fpath) != files[fname]:
+            raise InputError(f"{fpath}: checksum does not match database.json (file changed or damaged)")
+        try:
+            arrays[name] = np.load(fpath, allow_pickle=False)
+        except (ValueError, OSError, EOFError) as exc:
+            raise InputError(f"{fpath}: not a plain .npy array ({exc or 'empty file'})") from None
+        if not isinstance(arrays[name], np.ndarray):  # np.load opens an .npz archive as well
+            raise InputError(f"{fpath}: not a plain .npy array (an .npz archive)")
+    for name in ("poses", "place_ids", "q", "w", "map_points"):
+        if arrays[name] is None:
+            raise InputError(f"{path}: {name}.npy is missing from database.json")
+    return arrays
+
+
+def _database_model(path: Path, mhead, model):
+    """(model, its folder): the database's own model folder loaded, or ``model`` given by the caller, either
+    checked to be the one the descriptors were made with (sha256 of its config.json)."""
+    header_path = path / "database.json"
+    if not isinstance(mhead, dict):
+        raise InputError(f"{header_path}: 'model' must be a mapping")
+    folder_name = mhead.get("folder", "model")
+    if not isinstance(folder_name, str) or folder_name in ("", ".", "..") or "/" in folder_name \
+            or "\\" in folder_name:
+        raise InputError(f"{header_path}: model.folder must name a folder inside the database, not {folder_name!r}")
+    model_dir = path / folder_name
+    if model is None:
+        if not model_dir.is_dir():
+            raise InputError(f"{model_dir}: the database's model folder is missing")
+        if model_identity(model_dir) != mhead.get("config_sha256"):
+            raise InputError(f"{model_dir}: the model is not the one the database was built with")
+        return load_model(model_dir), model_dir
+    if model_identity(model_folder(model)) != mhead.get("config_sha256"):
+        raise InputError(f"{path}: built with another model than {model_folder(model)}")
+    return model, model_folder(model)
 
 
 def _config_from_header(cfg, header_path: Path) -> DatabaseConfig:
@@ -383,20 +474,18 @@ def _config_from_header(cfg, header_path: Path) -> DatabaseConfig:
             raise TypeError("'config.partition' and 'config.refine' must be mappings")
         partition = PartitionConfig(**_tupled(part))
         levels = np.asarray(partition.levels, dtype=np.float64)
-        if (levels.ndim != 2 or levels.shape[1] != 2 or len(levels) == 0 or np.isnan(levels).any()
-                or not (levels[:, 1] > 0).all() or not np.isfinite(levels[:, 1]).all()):
-            raise ValueError("config.partition.levels must be (range, voxel > 0) pairs")
-        if not (np.isfinite(float(partition.radius_m)) and float(partition.radius_m) > 0):
-            raise ValueError(f"config.partition.radius_m must be > 0, not {partition.radius_m}")
-        if not (int(partition.visibility_cols) >= 8 and float(partition.band_deg) >= 0):
-            raise ValueError("config.partition.visibility_cols must be ≥ 8 and band_deg ≥ 0")
+        if (levels.ndim != 2 or levels.shape[1] != 2 or not 1 <= len(levels) <= 64 or np.isnan(levels).any()
+                or not (levels[:, 0] > 0).all() or not ((levels[:, 1] >= 1e-3) & (levels[:, 1] <= 100)).all()):
+            raise ValueError("config.partition.levels must be 1 to 64 (range > 0, voxel in [0.001, 100] m) pairs")
+        number_in(partition.radius_m, 1e-3, MAX_RANGE_M, "config.partition.radius_m")
+        integer_in(partition.visibility_cols, 8, MAX_COLUMNS, "config.partition.visibility_cols")
+        number_in(partition.band_deg, 0.0, 90.0, "config.partition.band_deg")
+        integer_in(partition.workers, 1, 1024, "config.partition.workers")
         refine = _refine_from_dict(ref)
         spacing = cfg.get("spacing_m", 0.0)
         if isinstance(spacing, bool) or not isinstance(spacing, (int, float)):
             raise TypeError(f"config.spacing_m must be a number, not {spacing!r}")
-        spacing = float(spacing)
-        if not (np.isfinite(spacing) and spacing >= 0):
-            raise ValueError(f"config.spacing_m must be ≥ 0, not {spacing}")
+        spacing = number_in(spacing, 0.0, MAX_RANGE_M, "config.spacing_m")
         return DatabaseConfig(partition=partition, refine=refine, spacing_m=spacing)
     except (TypeError, ValueError, KeyError, AttributeError) as exc:
         raise InputError(f"{header_path}: unexpected value ({exc})") from None
@@ -422,10 +511,8 @@ def _refine_from_dict(d: dict) -> RefineConfig:
     voxel = d.get("map_voxel_m", cfg.map_voxel_m)
     if isinstance(voxel, bool) or not isinstance(voxel, (int, float)):
         raise TypeError(f"config.refine.map_voxel_m must be a number, not {voxel!r}")
-    voxel = float(voxel)
     # the stored map was thinned with this voxel; the registration's prepared map relies on it being real
-    if not (np.isfinite(voxel) and voxel > 0):
-        raise ValueError(f"config.refine.map_voxel_m must be > 0, not {voxel}")
+    voxel = number_in(voxel, 1e-3, 10.0, "config.refine.map_voxel_m")
     return replace(cfg, map_voxel_m=voxel)
 
 

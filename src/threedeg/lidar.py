@@ -14,6 +14,9 @@ import numpy as np
 
 from threedeg.errors import InputError
 
+MAX_BEAMS = 1024
+MAX_COLUMNS = 65536
+MAX_RANGE_M = 10_000.0
 
 @dataclass(frozen=True)
 class LidarModel:
@@ -29,14 +32,19 @@ class LidarModel:
 
     def __post_init__(self):
         problems = []
-        if self.beams < 1:
-            problems.append("beams must be ≥ 1")
-        if self.columns < 8:
-            problems.append("columns must be ≥ 8")
+        # Upper bounds are physical (no sensor has more): beams and columns size every image made for the sensor.
+        if not 1 <= self.beams <= MAX_BEAMS:
+            problems.append(f"beams must be in [1, {MAX_BEAMS}]")
+        if not 8 <= self.columns <= MAX_COLUMNS:
+            problems.append(f"columns must be in [8, {MAX_COLUMNS}]")
         if not self.fov_up_deg > self.fov_down_deg:
             problems.append("fov_up_deg must exceed fov_down_deg")
-        if not (0 <= self.range_min_m < self.range_max_m):
-            problems.append("need 0 ≤ range_min_m < range_max_m")
+        if not (-90 <= self.fov_down_deg and self.fov_up_deg <= 90):
+            problems.append("the FOV must lie within −90°…+90°")
+        if not (0 <= self.range_min_m < self.range_max_m <= MAX_RANGE_M):
+            problems.append(f"need 0 ≤ range_min_m < range_max_m ≤ {MAX_RANGE_M:g}")
+        if not all(-90 <= e <= 90 for e in self.elevations_deg):
+            problems.append("elevations_deg must lie within −90°…+90°")
         if self.elevations_deg and len(self.elevations_deg) != self.beams:
             problems.append(f"elevations_deg has {len(self.elevations_deg)} values for {self.beams} beams")
         if problems:
