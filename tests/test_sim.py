@@ -336,7 +336,7 @@ def test_bad_input_is_one_clear_error(tmp_path):
     other = tmp_path / "not-a-sequence"
     other.mkdir()
     (other / "notes.txt").write_text("keep me")
-    with pytest.raises(InputError, match="not a sequence folder"):
+    with pytest.raises(InputError, match="not an empty folder or an earlier sequence folder"):
         simulate_sequence("t-junction", other)
     assert (other / "notes.txt").read_text() == "keep me"
 

@@ -30,6 +30,7 @@ def _call(module: str, function: str, **kwargs):
 
     from threedeg.errors import InputError
 
+    importlib.import_module("threedeg.io.outputs").install_signal_cleanup()  # SIGTERM unwinds: temps removed
     try:
         mod = importlib.import_module(module)
         fn = getattr(mod, function)

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import tempfile
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -35,7 +34,7 @@ from scipy.spatial import cKDTree
 
 from threedeg import __version__
 from threedeg.errors import InputError
-from threedeg.io.atomic import replace_dir
+from threedeg.io.outputs import check_output_dir, staged_dir
 from threedeg.io.trajectory import Trajectory
 from threedeg.lidar import MAX_COLUMNS, MAX_RANGE_M, LidarModel, resolve_lidar
 from threedeg.model.runtime import integer_in, number_in, sha256_file
@@ -277,9 +276,7 @@ class PlaceDatabase:
     def save(self, path: str | Path) -> Path:
         """Write the database folder atomically (a temp folder renamed into place)."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
-        try:
+        with staged_dir(path) as tmp:
             files = {}
             for name in _ARRAYS:
                 arr = getattr(self, name)
@@ -287,13 +284,8 @@ class PlaceDatabase:
                     continue
                 np.save(tmp / f"{name}.npy", np.ascontiguousarray(arr), allow_pickle=False)
                 files[f"{name}.npy"] = sha256_file(tmp / f"{name}.npy")
-            if self.model_dir.resolve() != (tmp / "model").resolve():
-                shutil.copytree(self.model_dir, tmp / "model")
+            shutil.copytree(self.model_dir, tmp / "model")
             (tmp / "database.json").write_text(json.dumps(self._header(files), indent=2) + "\n")
-            replace_dir(tmp, path)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
         self.model_dir = path / "model"
         return path
 
@@ -522,7 +514,10 @@ def cmd_build_db(map: Path, trajectory: Path, out: Path, model: Path | None = No
     import sys
 
     from threedeg.io import read_points, read_trajectory
+    from threedeg.model.runtime import DEFAULT_MODEL_DIR
 
+    # Before any work: --out is new, empty or an earlier database, and holds none of the inputs.
+    out = check_output_dir(out, "database", inputs=(map, trajectory, model or DEFAULT_MODEL_DIR, lidar))
     if spacing < 0:
         raise InputError(f"--spacing must be ≥ 0, not {spacing}")
     cloud = read_points(map)

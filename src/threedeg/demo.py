@@ -33,17 +33,28 @@ class QueryOutcome:
 
 def run_demo(out: Path, world: str = DEMO_WORLD, seed: int = DEMO_SEED, model=None, queries: int | None = 30,
              console=None) -> dict:
+    """Write the demo folder ``out`` whole (staged, then swapped in; marked as a demo folder so that the next
+    demo may replace it) and return the summary."""
     from rich.console import Console
 
+    from threedeg.io.outputs import staged_dir, write_marker
+
+    console = console or Console()
+    out = Path(out)
+    with staged_dir(out) as stage:
+        summary = _demo_into(stage, world, seed, model, queries, console)
+        write_marker(stage, "demo")
+    console.print(f"wrote {out / 'demo.png'} and {out / 'summary.json'} (database in {out / 'database'})")
+    return summary
+
+
+def _demo_into(out: Path, world: str, seed: int, model, queries: int | None, console) -> dict:
     from threedeg.database import PlaceDatabase, load_model
     from threedeg.io.sequence import Sequence
     from threedeg.refine import relative_pose_error
     from threedeg.relocalize import Relocalizer
     from threedeg.sim import simulate_sequence
 
-    console = console or Console()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     timings = {}
 
     t = time.perf_counter()
@@ -85,7 +96,6 @@ def run_demo(out: Path, world: str = DEMO_WORLD, seed: int = DEMO_SEED, model=No
     png = out / "demo.png"
     plot_top_down(png, db.map_points, db.poses, seq.scan_poses.poses, estimates, outcomes, world)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    console.print(f"wrote {png} and {out / 'summary.json'} (database in {out / 'database'})")
     return summary
 
 
@@ -182,5 +192,10 @@ def plot_top_down(path: Path, map_points, place_poses, true_poses, estimates, ou
 
 def cmd_demo(out: Path = Path("threedeg-demo")) -> int:
     """``threedeg demo``: exit 0 when every query that was localized is correct and most are localized."""
-    summary = run_demo(Path(out))
+    from threedeg.io.outputs import check_output_dir
+    from threedeg.model.runtime import DEFAULT_MODEL_DIR
+
+    # Before any work: --out is new, empty or an earlier demo folder (not the shipped model's folder).
+    out = check_output_dir(Path(out), "demo", inputs=(DEFAULT_MODEL_DIR,))
+    summary = run_demo(out)
     return 0 if summary["wrong"] == 0 and summary["success_rate"] >= 0.5 else 1

@@ -11,13 +11,13 @@ the trigger keeps asking on every scan until one succeeds (up to ``max_retries``
 from __future__ import annotations
 
 import json
-import os
 import sys
-import tempfile
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 
 from threedeg.errors import InputError
+from threedeg.io.outputs import check_output_file, staged_file
 
 MODES = ("junction", "always")
 
@@ -100,9 +100,10 @@ class AtomicLines:
         self.count = 0
 
     def __enter__(self) -> AtomicLines:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, self._tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
-        self._file = os.fdopen(fd, "w")
+        with ExitStack() as stack:
+            tmp = stack.enter_context(staged_file(self.path))
+            self._file = stack.enter_context(open(tmp, "w"))
+            self._stack = stack.pop_all()
         return self
 
     def write(self, line: str) -> None:
@@ -110,13 +111,7 @@ class AtomicLines:
         self.count += 1
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        try:
-            self._file.close()
-            if exc_type is None:
-                os.replace(self._tmp, self.path)
-        finally:
-            if os.path.exists(self._tmp):
-                os.unlink(self._tmp)
+        self._stack.__exit__(exc_type, exc, tb)  # closes the file, then renames it onto path or removes it
 
 
 def run_stream(source, relocalizer, trigger: EventTrigger, top_k: int = 10):
@@ -157,6 +152,8 @@ def cmd_run(source: Path, db: Path, trigger: str = "junction", out: Path | None 
     config = TriggerConfig(mode=trigger)
     if top_k < 1:
         raise InputError(f"--top-k must be ≥ 1, not {top_k}")
+    if out is not None:  # before any work: a new or regular file that is none of the inputs; '-' is stdout
+        out = check_output_file(out, "run", inputs=(source, db), stdout_ok=True)
     src = open_scan_source(Path(source), lidar_topic=lidar_topic)
     hint = src.lidar_hint
     database = PlaceDatabase.load(db, lidar=hint)

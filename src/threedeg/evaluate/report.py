@@ -15,15 +15,13 @@ leaves a half-written report.
 from __future__ import annotations
 
 import math
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from threedeg.evaluate import metrics as M
 from threedeg.evaluate.summary import per_query_errors
+from threedeg.io.outputs import staged_dir, write_marker
 
 
 def _plt():
@@ -175,11 +173,10 @@ def lookup(summary: dict, dotted: str):
 def write_report(out_dir: str | Path, runs, summaries: dict[str, dict], place_poses: np.ndarray,
                  map_points: np.ndarray | None = None, title: str = "threedeg evaluation",
                  command: str | None = None) -> Path:
-    """Write the report folder atomically; ``runs`` are MethodRun objects, the first one drives the map plot."""
+    """Write the report folder atomically (with the marker by which a later ``evaluate --report`` recognises and
+    replaces it); ``runs`` are MethodRun objects, the first one drives the map plot."""
     out_dir = Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
+    with staged_dir(out_dir) as tmp:
         plots, skipped = _write_plots(tmp, runs, summaries, np.asarray(place_poses, float), map_points)
         lines = [f"# {title}", ""]
         if command:
@@ -196,13 +193,7 @@ def write_report(out_dir: str | Path, runs, summaries: dict[str, dict], place_po
         if notes:
             lines += ["## Skipped", ""] + [f"- {s}" for s in notes] + [""]
         (tmp / "index.md").write_text("\n".join(lines))
-        os.chmod(tmp, 0o755)
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        tmp.rename(out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        write_marker(tmp, "report")
     return out_dir
 
 

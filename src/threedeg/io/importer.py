@@ -16,8 +16,6 @@ The folder is written under a temporary name beside ``--out`` and renamed at the
 
 from __future__ import annotations
 
-import os
-import shutil
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +24,7 @@ import numpy as np
 
 from threedeg.errors import InputError
 from threedeg.io.datasets import ScanSource, open_scan_source
+from threedeg.io.outputs import check_output_dir, staged_dir
 from threedeg.io.pointcloud import PointCloud, read_points, write_points
 from threedeg.io.topology_labels import TopologyLabelConfig, derive_labels
 from threedeg.lidar import LidarModel, resolve_lidar
@@ -105,17 +104,14 @@ def cmd_import(bag: Path, out: Path, lidar_topic: str | None = None, pose_topic:
     from threedeg.io.sequence import _read_labels, write_sequence
 
     bag, out = Path(bag), Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise InputError(f"{out}: exists and is not an empty folder; choose a new --out")
+    # Before any work: --out is new, empty or an earlier import, and holds none of the inputs.
+    out = check_output_dir(out, "import", inputs=(bag, map, labels, lidar))
     src = open_scan_source(bag, lidar_topic)
     poses, stamps, info = _scan_poses(src, bag, pose_topic)
     model, lidar_how = _pick_lidar(src, lidar, bag)
     map_given = read_points(map) if map is not None else None  # read early: bad input before any work
-    tmp = out.parent / f".{out.name}.importing-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    try:
-        (tmp / "scans").mkdir(parents=True)
+    with staged_dir(out) as tmp:
+        (tmp / "scans").mkdir()
         chunks: list[np.ndarray] = []
         held = 0
         n = 0
@@ -156,12 +152,6 @@ def cmd_import(bag: Path, out: Path, lidar_topic: str | None = None, pose_topic:
         }
         write_sequence(tmp, map_cloud, poses[keep], [], poses, label_list, meta,
                        map_timestamps=stamps[keep], scan_timestamps=stamps)
-        if out.exists():
-            out.rmdir()  # an empty folder, checked above
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     if str(info.get("extrinsic", "")).startswith("none"):
         print(f"note: {info['extrinsic']}", file=sys.stderr)
     counts = {k: label_list.count(k) for k in ("straight", "junction", "turn")}

@@ -7,9 +7,7 @@ file name and the problem; nothing is returned half-read.
 
 from __future__ import annotations
 
-import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -94,17 +92,11 @@ def write_points(path: str | Path, cloud: PointCloud | np.ndarray, encoding: str
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """``path`` holds ``data`` whole or is as it was (a temp file renamed over it; removed on an error or signal)."""
+    from threedeg.io.outputs import staged_file
+
+    with staged_file(Path(path)) as tmp:
+        tmp.write_bytes(data)
 
 
 def _split_fields(names: list[str], columns: dict[str, np.ndarray]) -> PointCloud:

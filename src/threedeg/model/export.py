@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import shutil
 import sys
-import tempfile
 import warnings
 from pathlib import Path
 
@@ -19,7 +18,7 @@ from safetensors.torch import load_file, save_file
 from torch.nn import functional as F
 
 from threedeg.errors import InputError
-from threedeg.io.atomic import replace_dir
+from threedeg.io.outputs import staged_dir
 from threedeg.lidar import LidarModel
 from threedeg.model.config import CLASSES, FORMAT_VERSION, InputEncoding, ModelConfig, NetConfig
 from threedeg.model.networks import ClassifierProbs, ThreeDEG
@@ -199,9 +198,8 @@ def write_manifest(folder: Path, config: dict) -> dict:
 def save_model(model: ThreeDEG, mcfg: ModelConfig, out: Path, card: str = "", training: dict | None = None) -> dict:
     """Write the whole model folder at `out` (replacing it atomically). Returns config.json's content."""
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    # Sub-folders of an earlier model (training checkpoints and caches) are kept; its model files are replaced.
+    with staged_dir(out, keep_subfolders=True) as tmp:
         diffs = export_onnx(model, mcfg.spec, tmp)
         save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
                   str(tmp / "weights.safetensors"))
@@ -219,16 +217,7 @@ def save_model(model: ThreeDEG, mcfg: ModelConfig, out: Path, card: str = "", tr
             "training": training or {},
         }
         config = write_manifest(tmp, config)
-        if out.exists():
-            # Keep sub-folders (training checkpoints and caches); the model files themselves are replaced.
-            for sub in out.iterdir():
-                if sub.is_dir():
-                    sub.rename(tmp / sub.name)
-        replace_dir(tmp, out)
-        return config
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    return config
 
 
 def load_model_folder(folder: Path) -> tuple[ThreeDEG, ModelConfig, dict]:
@@ -259,9 +248,7 @@ def reexport_descriptor(src: Path, out: Path) -> dict:
     src, out = Path(src), Path(out)
     model, mcfg, cfg = load_model_folder(src)
     model = model.eval().cpu()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with staged_dir(out) as tmp:
         for f in src.iterdir():
             if f.is_file() and f.name in cfg["files"] and f.name != "descriptor.onnx":
                 shutil.copy2(f, tmp / f.name)
@@ -271,11 +258,7 @@ def reexport_descriptor(src: Path, out: Path) -> dict:
         config = {k: v for k, v in cfg.items() if k != "files"}
         config["onnx_max_abs_diff"] = {**cfg.get("onnx_max_abs_diff", {}), "descriptor.onnx": diff}
         config = write_manifest(tmp, config)
-        replace_dir(tmp, out)
-        return config
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    return config
 
 
 def main(argv=None) -> int:

@@ -2,10 +2,24 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
 from threedeg.errors import InputError
+from threedeg.io.outputs import check_output_dir, check_output_file
+
+
+def check_outputs(world: str, out: Path, lidar: str, preview: Path | None) -> tuple[Path, Path | None]:
+    """Before any work: --out is new, empty or an earlier simulated sequence and --preview a new or regular file,
+    neither of them the world or the LiDAR file given."""
+    inputs = (world, lidar)  # names of presets are no files: the guard passes over what does not exist
+    out = check_output_dir(out, "simulate", inputs=inputs)
+    if preview is not None:
+        if os.path.realpath(preview) == os.path.realpath(out):
+            raise InputError(f"{preview}: --preview names the --out folder; give a PNG file")
+        preview = check_output_file(preview, "png", inputs=inputs, option="--preview")
+    return out, preview
 
 
 def cmd_simulate(world: str, out: Path, seed: int = 0, lidar: str = "vlp16", platform: str = "ground",
@@ -17,6 +31,7 @@ def cmd_simulate(world: str, out: Path, seed: int = 0, lidar: str = "vlp16", pla
     from threedeg.sim.map_styles import resolve_map_style
     from threedeg.sim.sequence import simulate_sequence
 
+    out, preview = check_outputs(world, Path(out), lidar, preview)
     if scale is not None and not scale > 0:
         raise InputError(f"--scale must be positive (got {scale})")
     style = None

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from threedeg.io.outputs import staged_file
 from threedeg.sim.network import DriftGraph
 
 LABEL_COLOURS = {"straight": "#2a9d8f", "junction": "#e63946", "turn": "#f4a261"}
@@ -52,16 +51,9 @@ def draw_preview(path: Path, map_xyz: np.ndarray, map_poses: np.ndarray, scan_po
     ax.set_title(title)
     ax.legend(loc="best", fontsize=7, markerscale=1.5)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
-    os.close(fd)
     try:
-        # No date or software version in the PNG metadata: the same seed gives the same bytes.
-        fig.savefig(tmp, metadata={"Software": None})
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+        with staged_file(path) as tmp:
+            # No date or software version in the PNG metadata: the same seed gives the same bytes.
+            fig.savefig(tmp, format="png", metadata={"Software": None})
     finally:
         plt.close(fig)

@@ -13,8 +13,6 @@ gives byte-identical files.
 from __future__ import annotations
 
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -23,7 +21,7 @@ from scipy.spatial.transform import Rotation
 
 from threedeg import __version__
 from threedeg.errors import InputError
-from threedeg.io.atomic import replace_dir
+from threedeg.io.outputs import check_output_dir, staged_dir
 from threedeg.io.pointcloud import PointCloud
 from threedeg.io.sequence import write_sequence
 from threedeg.lidar import LidarModel, resolve_lidar
@@ -340,20 +338,15 @@ def _shift_samples(samples, offset: float):
 
 
 def _check_out(out: Path) -> None:
-    """The output may be new, an empty folder or an earlier sequence folder (replaced); nothing else."""
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not (out / "meta.json").exists():
-        raise InputError(f"{out}: folder exists and is not a sequence folder (not overwritten)")
+    """The output may be new, an empty folder or an earlier simulated sequence folder (replaced); nothing else."""
+    check_output_dir(out, "simulate")
 
 
 def _write_atomically(out: Path, map_cloud, map_poses, map_times, scans, scan_poses, scan_times, labels,
                       place_labels, meta, preview, world, extra_trajectories: dict | None = None) -> None:
     out = Path(out)
     _check_out(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
-    try:
+    with staged_dir(out) as tmp:
         write_sequence(tmp, map_cloud, map_poses, scans, scan_poses, labels, meta,
                        map_timestamps=map_times, scan_timestamps=scan_times)
         (tmp / "map_labels.csv").write_text(
@@ -370,10 +363,6 @@ def _write_atomically(out: Path, map_cloud, map_poses, map_times, scans, scan_po
                 target = tmp / target.relative_to(out.resolve())
             draw_preview(target, map_cloud.xyz, map_poses, scan_poses, labels, world.graph,
                          title=f"{meta['world']} (seed {meta['seed']})")
-        replace_dir(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def simulate_sequence(world: str | Path, out: Path, *, seed: int = 0, lidar: str | LidarModel = "vlp16",

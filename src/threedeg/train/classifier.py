@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
@@ -217,7 +216,7 @@ def refit_classifier(model_dir: Path, train_dirs: Sequence[Path], out: Path, val
     {"before": …, "after": …, "loss_curve": […], "seconds": …} (before/after: held-out scores or None)."""
     from safetensors.torch import load_file, save_file
 
-    from threedeg.io.atomic import replace_dir
+    from threedeg.io.outputs import staged_dir
     from threedeg.model.export import export_classifier_onnx, write_manifest
     from threedeg.model.runtime import DescriptorModel
 
@@ -258,9 +257,8 @@ def refit_classifier(model_dir: Path, train_dirs: Sequence[Path], out: Path, val
         was = "–" if before is None else f"{before['macro_recall']:.3f}"
         log(f"held-out macro recall {was} → {after['macro_recall']:.3f} ({seconds:.1f} s of fitting)")
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    in_place = out.exists() and out.resolve() == model_dir.resolve()
+    with staged_dir(out, keep_subfolders=in_place) as tmp:  # in place, its checkpoints and caches are kept
         for name in rt.files:
             if name not in ("classifier.onnx", "weights.safetensors", "MODEL_CARD.md"):
                 shutil.copy2(model_dir / name, tmp / name)
@@ -303,12 +301,4 @@ def refit_classifier(model_dir: Path, train_dirs: Sequence[Path], out: Path, val
             sess = ort.InferenceSession(str(tmp / "classifier.onnx"), providers=["CPUExecutionProvider"])
             if scores_summary(sess.run(["probs"], {"q": val_q.q})[0], val_q.labels)["confusion"] != after["confusion"]:
                 raise RuntimeError("classifier.onnx does not reproduce the trained head's predictions")
-        if out.exists() and out.resolve() == model_dir.resolve():
-            for sub in out.iterdir():  # keep checkpoints and caches
-                if sub.is_dir():
-                    sub.rename(tmp / sub.name)
-        replace_dir(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return {"before": before, "after": after, "loss_curve": curve, "seconds": seconds}

@@ -9,6 +9,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from threedeg.errors import InputError
+from threedeg.io.outputs import check_output_dir
 from threedeg.model.config import VARIANTS, InputEncoding, ModelConfig, default_net_config, default_spec
 from threedeg.train.data import check_lidar, load_sequence_images, open_training_sequence
 from threedeg.train.loop import TrainConfig, train
@@ -49,6 +50,22 @@ def model_card(mcfg: ModelConfig, cfg: TrainConfig, train_dirs, val_dirs, result
     return "\n".join(lines) + "\n"
 
 
+def _init_dir(init) -> Path | None:
+    from threedeg.model.runtime import DEFAULT_MODEL_DIR
+
+    return None if init is None else DEFAULT_MODEL_DIR if str(init) == "default" else Path(init)
+
+
+def check_model_out(out: Path, dirs, val=(), init=None) -> Path:
+    """Before any work: --out is new, empty or an earlier model folder (its checkpoints are kept), is not the
+    shipped model, and neither is nor holds an input (training and --val folders, the --init model)."""
+    from threedeg.model.runtime import DEFAULT_MODEL_DIR
+
+    if os.path.realpath(out) == os.path.realpath(DEFAULT_MODEL_DIR):
+        raise InputError(f"{out}: is the shipped default model; write the trained model elsewhere")
+    return check_output_dir(out, "model", inputs=(*dirs, *val, _init_dir(init)))
+
+
 def run_training(dirs, out: Path, variant: str = "3deg-eq", init=None, epochs=None, val=(), device="auto", seed=0,
                  resume=False, config: TrainConfig | None = None, cols: int = 360, progress: bool = True,
                  note: str = "", log=print, cache_dir: Path | None = None, oreos_out: Path | None = None) -> dict:
@@ -62,10 +79,7 @@ def run_training(dirs, out: Path, variant: str = "3deg-eq", init=None, epochs=No
         raise InputError("train: give at least one sequence folder")
     if variant not in VARIANTS:
         raise InputError(f"unknown variant '{variant}': use one of {', '.join(VARIANTS)}")
-    out = Path(out)
-    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / "config.json").exists()
-                                              and not (out / CHECKPOINT).exists())):
-        raise InputError(f"{out}: exists and is not a model folder; choose a new --out")
+    out = check_model_out(Path(out), dirs, val, init)
     seqs = [open_training_sequence(d) for d in dirs]
     val_seqs = [open_training_sequence(d) for d in val]
     if init is not None:
@@ -135,6 +149,8 @@ def run_training(dirs, out: Path, variant: str = "3deg-eq", init=None, epochs=No
 
 def cmd_train(dirs, out, variant="3deg-eq", init=None, epochs=None, val=(), device="auto", seed=0,
               resume=False, classifier_only=False, no_return_prob: float = 0.0) -> int:
+    if not classifier_only:  # before any work (the re-fit checks its own --out below, against its --init)
+        out = check_model_out(Path(out), dirs, val, init)
     try:
         import torch  # noqa: F401
     except ImportError:
@@ -148,8 +164,10 @@ def cmd_train(dirs, out, variant="3deg-eq", init=None, epochs=None, val=(), devi
         if init is None:
             raise InputError("train --classifier-only: give the model to re-fit with --init (a folder or 'default')")
         init_dir = DEFAULT_MODEL_DIR if str(init) == "default" else Path(init)
-        if Path(out).resolve() == DEFAULT_MODEL_DIR.resolve():
-            raise InputError(f"{out}: is the shipped default model; write the re-fitted model elsewhere")
+        if os.path.realpath(out) == os.path.realpath(init_dir):
+            raise InputError(f"{out}: is the --init model; write the re-fitted model to a new --out folder (the "
+                             "model it is made from stays as it is)")
+        out = check_model_out(Path(out), dirs, val, init)
         r = refit_classifier(init_dir, [Path(d) for d in dirs], Path(out), [Path(d) for d in val],
                              ClassifierFitConfig(seed=seed))
         if r["after"] is None:
