@@ -224,18 +224,20 @@ def _segment_distance_2d(p0, p1, q0, q1) -> float:
     return float(np.min(np.linalg.norm(P - (q0[:2] + t[:, None] * d), axis=1)))
 
 
-def grow_network(config: GrowthConfig, rng: np.random.Generator) -> DriftGraph:
-    """Grow drifts from an entrance: gentle bends, then a junction (T/X/Y), a turn or a dead end."""
-    b = _Builder(rng, config.style)
-    start = b.node([0.0, 0.0, 0.0])
-    heading0 = float(rng.uniform(-np.pi, np.pi))
-    frontier = [(start, heading0, b.draw_section(), 0)]
-    total = 0.0
-    events, weights = zip(*config.events)
-    weights = np.asarray(weights) / np.sum(weights)
+class _Growth:
+    """One run of ``grow_network``: the builder, the open drift ends still to grow, the drift length so far."""
 
-    def graph_near(start: int, limit: float) -> set[int]:
+    def __init__(self, config: GrowthConfig, rng: np.random.Generator):
+        self.config, self.rng = config, rng
+        self.b = _Builder(rng, config.style)
+        start = self.b.node([0.0, 0.0, 0.0])
+        heading0 = float(rng.uniform(-np.pi, np.pi))
+        self.frontier = [(start, heading0, self.b.draw_section(), 0)]
+        self.total = 0.0
+
+    def graph_near(self, start: int, limit: float) -> set[int]:
         """Nodes within ``limit`` metres of ``start`` along the drifts (Dijkstra on the small graph)."""
+        b = self.b
         adj: dict[int, list[tuple[int, float]]] = {}
         for u, v in b.edges:
             d = float(np.linalg.norm(b.nodes[u] - b.nodes[v]))
@@ -252,11 +254,12 @@ def grow_network(config: GrowthConfig, rng: np.random.Generator) -> DriftGraph:
                     todo.append((d0 + d, v))
         return set(best)
 
-    def collides(p_from, p_to, from_node, width):
+    def collides(self, p_from, p_to, from_node, width) -> bool:
         # Drifts connected to the start within a few widths along the network may come close to it (they
         # meet it at a junction or a bend); any other drift must stay a rock pillar away.
+        config, b = self.config, self.b
         limit = 2.0 * (width + config.style.width_m[1] + config.clearance_m)
-        near = graph_near(from_node, limit)
+        near = self.graph_near(from_node, limit)
         for (u, v), sec in zip(b.edges, b.section):
             if u in near or v in near:
                 continue
@@ -265,61 +268,52 @@ def grow_network(config: GrowthConfig, rng: np.random.Generator) -> DriftGraph:
                 return True
         return False
 
-    guard = 0
-    while frontier and total < config.target_length_m and guard < 400:
-        guard += 1
-        # Breadth first keeps the network compact; a random pick among the oldest two adds variety.
-        k = 0 if len(frontier) == 1 else int(rng.integers(0, min(2, len(frontier))))
-        node, heading, section, depth = frontier.pop(k)
+    def drift(self, node: int, heading: float, section) -> tuple[int, float, bool]:
+        """Grow one drift from ``node`` in gentle bends, maybe on a ramp: (its end, heading there, blocked)."""
+        config, rng, b = self.config, self.rng, self.b
         length = float(rng.uniform(*config.drift_length_m))
         grade = 0.0
         if rng.random() < config.style.ramp_prob:
             grade = float(rng.uniform(*config.style.ramp_grade)) * float(rng.choice([-1.0, 1.0]))
         run = 0.0
         cur = node
-        blocked = False
         while run < length:
             step = float(rng.uniform(*config.step_m))
             heading += np.radians(rng.normal(0.0, config.heading_walk_deg))
             p = b.nodes[cur] + np.array([np.cos(heading) * step, np.sin(heading) * step, grade * step])
-            if collides(b.nodes[cur], p, cur, section[0]):
-                blocked = True
-                break
+            if self.collides(b.nodes[cur], p, cur, section[0]):
+                return cur, heading, True
             nxt = b.node(p)
             b.edge(cur, nxt, section)
             b.maybe_niche(0.5 * (b.nodes[cur] + p), heading, section)
             b.maybe_passing_bay(b.nodes[cur], p, heading, section)
             cur = nxt
             run += step
-            total += step
-        if blocked or cur == node:
-            continue
-        event = events[int(rng.choice(len(events), p=weights))]
-        if depth == 0 and event == "end":
-            event = "T"  # the entrance drift always leads somewhere
-        if event == "end":
-            continue
-        if event == "turn":
-            turn = np.radians(rng.uniform(50, 100)) * rng.choice([-1.0, 1.0])
-            heading_in = heading
-            # A turn is cut over two nodes so that it is a bend, not a kink.
-            for k, frac in enumerate((0.5, 0.5)):
-                if k == 1:  # the corner is the middle node of the bend
-                    b.maybe_bend_bay(b.nodes[cur], heading_in, turn, section)
-                heading += frac * turn
-                step = float(rng.uniform(*config.step_m))
-                p = b.nodes[cur] + np.array([np.cos(heading) * step, np.sin(heading) * step, 0.0])
-                if collides(b.nodes[cur], p, cur, section[0]):
-                    blocked = True
-                    break
-                nxt = b.node(p)
-                b.edge(cur, nxt, section)
-                cur = nxt
-            if not blocked:
-                frontier.append((cur, heading, section, depth + 1))
-            continue
-        if event in ("T", "X", "Y"):
-            b.maybe_chamber(cur, heading, section)
+            self.total += step
+        return cur, heading, False
+
+    def turn(self, cur: int, heading: float, section, depth: int) -> None:
+        """A turn of 50–100°, cut over two nodes so that it is a bend, not a kink; its end joins the frontier."""
+        config, rng, b = self.config, self.rng, self.b
+        turn = np.radians(rng.uniform(50, 100)) * rng.choice([-1.0, 1.0])
+        heading_in = heading
+        for k, frac in enumerate((0.5, 0.5)):
+            if k == 1:  # the corner is the middle node of the bend
+                b.maybe_bend_bay(b.nodes[cur], heading_in, turn, section)
+            heading += frac * turn
+            step = float(rng.uniform(*config.step_m))
+            p = b.nodes[cur] + np.array([np.cos(heading) * step, np.sin(heading) * step, 0.0])
+            if self.collides(b.nodes[cur], p, cur, section[0]):
+                return
+            nxt = b.node(p)
+            b.edge(cur, nxt, section)
+            cur = nxt
+        self.frontier.append((cur, heading, section, depth + 1))
+
+    def junction(self, event: str, cur: int, heading: float, section, depth: int) -> None:
+        """A T, X or Y junction at ``cur``: its branches join the frontier (straight on keeps the section)."""
+        rng, b = self.rng, self.b
+        b.maybe_chamber(cur, heading, section)
         if event == "T":
             branches = [heading + np.pi / 2, heading - np.pi / 2]
             if rng.random() < 0.5:  # a T seen along its stem, or a side branch off a straight drift
@@ -332,10 +326,33 @@ def grow_network(config: GrowthConfig, rng: np.random.Generator) -> DriftGraph:
         for h in branches:
             h = float(h + np.radians(rng.normal(0, 6)))
             new_section = section if abs(np.angle(np.exp(1j * (h - heading)))) < 0.3 else b.draw_section()
-            frontier.append((cur, h, new_section, depth + 1))
-    if len(b.edges) < 2:
+            self.frontier.append((cur, h, new_section, depth + 1))
+
+
+def grow_network(config: GrowthConfig, rng: np.random.Generator) -> DriftGraph:
+    """Grow drifts from an entrance: gentle bends, then a junction (T/X/Y), a turn or a dead end."""
+    growth = _Growth(config, rng)
+    events, weights = zip(*config.events)
+    weights = np.asarray(weights) / np.sum(weights)
+    guard = 0
+    while growth.frontier and growth.total < config.target_length_m and guard < 400:
+        guard += 1
+        # Breadth first keeps the network compact; a random pick among the oldest two adds variety.
+        k = 0 if len(growth.frontier) == 1 else int(rng.integers(0, min(2, len(growth.frontier))))
+        node, heading, section, depth = growth.frontier.pop(k)
+        cur, heading, blocked = growth.drift(node, heading, section)
+        if blocked or cur == node:
+            continue
+        event = events[int(rng.choice(len(events), p=weights))]
+        if depth == 0 and event == "end":
+            event = "T"  # the entrance drift always leads somewhere
+        if event == "turn":
+            growth.turn(cur, heading, section, depth)
+        elif event != "end":
+            growth.junction(event, cur, heading, section, depth)
+    if len(growth.b.edges) < 2:
         raise InputError("procedural network: growth produced no drifts (try another seed)")
-    return b.graph()
+    return growth.b.graph()
 
 
 def t_junction(rng: np.random.Generator, style: DriftStyle, main_m: float = 36.0, branch_m: float = 18.0,

@@ -204,11 +204,8 @@ def roll_range(model: ThreeDEG, cfg: TrainConfig, stage: int, step: int, steps_p
 
 
 # -- the loop ---------------------------------------------------------------------------------------------
-def train(model: ThreeDEG, mcfg: ModelConfig, train_seqs: list[SequenceImages], val_seqs: list[SequenceImages],
-          cfg: TrainConfig, device: str = "auto", checkpoint_dir: Path | None = None, resume: bool = False,
-          progress: bool = True, log: Callable[[str], None] = print,
-          on_stage1_end: Callable[[ThreeDEG, dict], None] | None = None) -> dict:
-    """Train in place; returns {"history": [...], "seconds": ..., "epoch_seconds": [...]}."""
+def _start_processes(device: str, cfg: TrainConfig):
+    """The device, and this process's rank among ``world`` (DDP under torchrun, else 0 of 1)."""
     import torch.distributed as dist
 
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
@@ -220,6 +217,74 @@ def train(model: ThreeDEG, mcfg: ModelConfig, train_seqs: list[SequenceImages], 
     torch.manual_seed(cfg.seed)
     if dev.type == "cpu":
         torch.set_num_threads(max(1, cfg.threads))
+    return dev, distributed, rank, world
+
+
+def _resume(checkpoint_dir: Path, model: ThreeDEG, dev, cfg: TrainConfig, total_epochs: int, log):
+    """The training state and the optimiser of the stage it stopped in, from the checkpoint."""
+    state, opt_state = load_checkpoint(checkpoint_dir, model)
+    model.to(dev)
+    stage = 1 if state["epoch"] < cfg.epochs else 2
+    opt = _make_optimizer(model, stage, cfg)
+    if state.get("stage") == stage and opt_state:
+        sd = opt.state_dict()
+        sd["state"] = {pid: {k: v.to(dev) if k != "step" else v for k, v in st.items()}
+                       for pid, st in opt_state.items()}
+        opt.load_state_dict(sd)
+    log(f"resumed at epoch {state['epoch']} of {total_epochs}")
+    return state, opt
+
+
+def _run_epoch(model, objective, opt, pool, cfg: TrainConfig, epoch: int, rank: int, steps: int, dev,
+               advance) -> tuple[int, bool, dict[str, float]]:
+    """One epoch of optimiser steps: (stage, whether negatives were hard, summed losses)."""
+    stage = 1 if epoch < cfg.epochs else 2
+    hard = stage == 2 or epoch >= round(cfg.hard_after * cfg.epochs)
+    rng = np.random.default_rng([cfg.seed, epoch, rank])
+    model.train()
+    sums: dict[str, float] = {}
+
+    def t(x):
+        return torch.from_numpy(np.ascontiguousarray(x)).to(dev)
+
+    for step in range(steps):
+        slots = (pool.balanced_slots(rng, cfg.batch) if stage == 2
+                 else rng.integers(0, len(pool), cfg.batch))
+        tb = pool.sample(rng, slots, hard, roll_range(model, cfg, stage, epoch * steps + step, steps))
+        loss, parts = objective(t(tb.anchor), t(tb.positive), t(tb.negative), t(tb.delta_theta),
+                                t(tb.anchor_label), t(tb.positive_label), stage == 2)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        for k, v in {"loss": loss, **parts}.items():
+            sums[k] = sums.get(k, 0.0) + float(v.detach())
+        advance()
+    return stage, hard, sums
+
+
+def _validate_and_log(record: dict, seconds: float, model, val_seqs, dev, cfg: TrainConfig, total_epochs: int,
+                      log) -> None:
+    """Rank 0's validation figures (into ``record``) and the epoch's line."""
+    epoch, stage = record["epoch"], record["stage"]
+    if val_seqs:
+        v = validate(model, val_seqs, dev, cfg.val_seed)
+        record["val"] = v
+        cr = v.get("classifier_recall")
+        log(f"epoch {epoch}/{total_epochs} stage {stage} loss {record['loss']:.4f} "
+            f"val R@1 {v['recall_at_k']['1']:.3f} yaw MAE {v['yaw_mae_deg']:.1f}°"
+            + (f" cls recall {cr:.3f}" if cr is not None else "") + f" ({seconds:.0f} s)")
+    else:
+        log(f"epoch {epoch}/{total_epochs} stage {stage} loss {record['loss']:.4f} ({seconds:.0f} s)")
+
+
+def train(model: ThreeDEG, mcfg: ModelConfig, train_seqs: list[SequenceImages], val_seqs: list[SequenceImages],
+          cfg: TrainConfig, device: str = "auto", checkpoint_dir: Path | None = None, resume: bool = False,
+          progress: bool = True, log: Callable[[str], None] = print,
+          on_stage1_end: Callable[[ThreeDEG, dict], None] | None = None) -> dict:
+    """Train in place; returns {"history": [...], "seconds": ..., "epoch_seconds": [...]}."""
+    import torch.distributed as dist
+
+    dev, distributed, rank, world = _start_processes(device, cfg)
     model.to(dev)
     pool = TripletPool(train_seqs, cfg.sampling)
     if len(pool) == 0:
@@ -234,16 +299,7 @@ def train(model: ThreeDEG, mcfg: ModelConfig, train_seqs: list[SequenceImages], 
     state = {"epoch": 0, "history": [], "epoch_seconds": []}
     opt = _make_optimizer(model, 1, cfg)
     if resume and checkpoint_dir is not None and (checkpoint_dir / "state.json").exists():
-        state, opt_state = load_checkpoint(checkpoint_dir, model)
-        model.to(dev)
-        stage = 1 if state["epoch"] < cfg.epochs else 2
-        opt = _make_optimizer(model, stage, cfg)
-        if state.get("stage") == stage and opt_state:
-            sd = opt.state_dict()
-            sd["state"] = {pid: {k: v.to(dev) if k != "step" else v for k, v in st.items()}
-                           for pid, st in opt_state.items()}
-            opt.load_state_dict(sd)
-        log(f"resumed at epoch {state['epoch']} of {total_epochs}")
+        state, opt = _resume(checkpoint_dir, model, dev, cfg, total_epochs, log)
     steps = max(1, cfg.triplets_per_epoch // (cfg.batch * world))
     t_start = time.perf_counter()
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
@@ -252,40 +308,16 @@ def train(model: ThreeDEG, mcfg: ModelConfig, train_seqs: list[SequenceImages], 
                   TimeRemainingColumn(), transient=True, disable=not progress or rank != 0) as bar:
         task = bar.add_task("training", total=(total_epochs - state["epoch"]) * steps)
         for epoch in range(state["epoch"], total_epochs):
-            stage = 1 if epoch < cfg.epochs else 2
             if epoch == cfg.epochs and state.get("stage") != 2:
                 opt = _make_optimizer(model, 2, cfg)
-            hard = stage == 2 or epoch >= round(cfg.hard_after * cfg.epochs)
-            rng = np.random.default_rng([cfg.seed, epoch, rank])
             t0 = time.perf_counter()
-            model.train()
-            sums: dict[str, float] = {}
-            for step in range(steps):
-                slots = (pool.balanced_slots(rng, cfg.batch) if stage == 2
-                         else rng.integers(0, len(pool), cfg.batch))
-                tb = pool.sample(rng, slots, hard, roll_range(model, cfg, stage, epoch * steps + step, steps))
-                def t(x):
-                    return torch.from_numpy(np.ascontiguousarray(x)).to(dev)
-                loss, parts = objective(t(tb.anchor), t(tb.positive), t(tb.negative), t(tb.delta_theta),
-                                        t(tb.anchor_label), t(tb.positive_label), stage == 2)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                for k, v in {"loss": loss, **parts}.items():
-                    sums[k] = sums.get(k, 0.0) + float(v.detach())
-                bar.advance(task)
+            stage, hard, sums = _run_epoch(model, objective, opt, pool, cfg, epoch, rank, steps, dev,
+                                           lambda: bar.advance(task))
             seconds = time.perf_counter() - t0
             record = {"epoch": epoch + 1, "stage": stage, "hard_negatives": hard, "seconds": round(seconds, 2),
                       **{k: v / steps for k, v in sums.items()}}
-            if rank == 0 and val_seqs:
-                v = validate(model, val_seqs, dev, cfg.val_seed)
-                record["val"] = v
-                cr = v.get("classifier_recall")
-                log(f"epoch {epoch + 1}/{total_epochs} stage {stage} loss {record['loss']:.4f} "
-                    f"val R@1 {v['recall_at_k']['1']:.3f} yaw MAE {v['yaw_mae_deg']:.1f}°"
-                    + (f" cls recall {cr:.3f}" if cr is not None else "") + f" ({seconds:.0f} s)")
-            elif rank == 0:
-                log(f"epoch {epoch + 1}/{total_epochs} stage {stage} loss {record['loss']:.4f} ({seconds:.0f} s)")
+            if rank == 0:
+                _validate_and_log(record, seconds, model, val_seqs, dev, cfg, total_epochs, log)
             state["history"].append(record)
             state["epoch_seconds"].append(seconds)
             state["epoch"] = epoch + 1
