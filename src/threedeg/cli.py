@@ -176,7 +176,7 @@ def evaluate(
 def import_(
     bag: Path = typer.Argument(..., help="ROS 1 .bag, ROS 2 folder (sqlite3/mcap), a KITTI folder, or a folder "
                                "of scans with a .tum file."),
-    out: Path = typer.Option(..., "--out", help="Sequence folder to write (new or empty)."),
+    out: Path = typer.Option(..., "--out", help="Sequence folder to write (new, empty, or an earlier import)."),
     lidar_topic: str | None = typer.Option(None, "--lidar-topic",
                                            help="PointCloud2 topic (default: the bag's only one)."),
     pose_topic: str | None = typer.Option(None, "--pose-topic",

@@ -120,7 +120,7 @@ def cmd_evaluate(dirs: list[Path], db: Path, json_out: bool = False, report: Pat
     if not dirs:
         raise InputError("evaluate: give at least one sequence folder")
     if report is not None:  # before any work: new, empty or an earlier report, holding none of the inputs
-        report = check_output_dir(report, "report", inputs=(*dirs, db), option="--report")
+        report = check_output_dir(report, "report", inputs=(*dirs, db, config), option="--report")
     settings = load_settings(config)
     total = _open_sequences(dirs)
     database = PlaceDatabase.load(db)
