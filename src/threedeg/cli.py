@@ -1,11 +1,14 @@
 """The command line: thin. It parses, calls the API, prints. Imports are lazy so `--help` is instant.
 
-Every command's work lives in the module of its stage; a command whose stage is not built yet says so
-in one line and exits 2. Bad input (``InputError``) is one line on stderr and exit code 2.
+Every command's work lives in the module of its stage. Exit codes (docs/design.md): 0 done (``locate``:
+localized), 1 ran but could not localize, 2 bad usage or bad input — an ``InputError`` or any ``OSError``
+(the path and the problem) — as one line on stderr, 3 an internal error: one line naming a file in the temp
+folder that holds the traceback. Never a traceback on the terminal.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -16,7 +19,7 @@ from threedeg import __version__
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Global re-localization of a LiDAR scan in a prebuilt tunnel, mine or cave map (3DEG).")
 
-EXIT_OK, EXIT_NOT_LOCALIZED, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_OK, EXIT_NOT_LOCALIZED, EXIT_BAD_INPUT, EXIT_INTERNAL_ERROR = 0, 1, 2, 3
 
 
 def fail(message: str, code: int = EXIT_BAD_INPUT):
@@ -25,26 +28,109 @@ def fail(message: str, code: int = EXIT_BAD_INPUT):
 
 
 def _call(module: str, function: str, **kwargs):
-    """Import a stage lazily and run it, turning bad input into one line and exit 2."""
+    """Import a stage lazily and run it: bad input and OS errors are one line and exit 2, anything else is an
+    internal error (exit 3, the traceback in a file)."""
     import importlib
 
     from threedeg.errors import InputError
 
     importlib.import_module("threedeg.io.outputs").install_signal_cleanup()  # SIGTERM unwinds: temps removed
+    stdout, sys.stdout = sys.stdout, _NamedStdout(sys.stdout)
     try:
-        mod = importlib.import_module(module)
-        fn = getattr(mod, function)
-    except (ImportError, AttributeError) as exc:
-        if isinstance(exc, ImportError) and exc.name and not exc.name.startswith("threedeg"):
-            fail(f"a dependency is missing: {exc.name} (install the extra that provides it)")
-        fail(f"'{function.removeprefix('cmd_').replace('_', '-')}' is not built yet in this version")
-    try:
+        try:
+            fn = getattr(importlib.import_module(module), function)
+        except ImportError as exc:
+            if exc.name and not exc.name.startswith("threedeg"):
+                fail(f"a dependency is missing: {exc.name} (install the extra that provides it)")
+            raise
         code = fn(**kwargs)
+        # A full disk or a closed pipe behind stdout shows here, inside the guard, not at interpreter exit.
+        sys.stdout.flush()
+    except (typer.Exit, typer.Abort):
+        raise
     except InputError as exc:
         fail(str(exc))
     except KeyboardInterrupt:
         fail("interrupted", 130)
+    except OSError as exc:
+        if exc.filename == STDOUT_NAME:
+            _silence(stdout)
+        fail(_os_error_line(exc))
+    except Exception as exc:
+        try:
+            stdout.flush()
+        except OSError:
+            _silence(stdout)
+        fail(_internal_error_line(exc), EXIT_INTERNAL_ERROR)
+    finally:
+        sys.stdout = stdout
     raise typer.Exit(code or 0)
+
+
+STDOUT_NAME = "standard output"
+
+
+class _NamedStdout:
+    """sys.stdout while a command runs: an OSError of a write or flush (which carries no file name) is
+    re-raised naming standard output, so that ``locate > /dev/full`` says what is full."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def write(self, text):
+        try:
+            return self._stream.write(text)
+        except OSError as exc:
+            raise OSError(exc.errno, exc.strerror or str(exc), STDOUT_NAME) from None
+
+    def flush(self):
+        try:
+            self._stream.flush()
+        except OSError as exc:
+            raise OSError(exc.errno, exc.strerror or str(exc), STDOUT_NAME) from None
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
+def _os_error_line(exc: OSError) -> str:
+    """``PATH: problem`` (``PATH → PATH2: problem`` for a rename) of an OSError."""
+    problem = " ".join((exc.strerror or str(exc) or type(exc).__name__).split())
+    names = [n if isinstance(n, str) else os.fsdecode(n) if isinstance(n, bytes) else str(n)
+             for n in (exc.filename, exc.filename2) if n is not None]
+    return f"{' → '.join(names)}: {problem}" if names else problem
+
+
+def _silence(stream) -> None:
+    """After stdout failed, point its descriptor at /dev/null: the interpreter's own flush at exit would
+    otherwise print a second error (and exit 120)."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, stream.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):
+        pass  # stdout without a descriptor (a test runner's buffer) has nothing to flush at exit
+
+
+def _internal_error_line(exc: BaseException) -> str:
+    """Write the traceback to a new file in the temp folder; the line says what happened and where it is."""
+    import platform
+    import tempfile
+    import time
+    import traceback
+
+    what = " ".join(f"{type(exc).__name__}: {exc}".split())
+    what = what if len(what) <= 200 else what[:197] + "..."
+    try:
+        fd, name = tempfile.mkstemp(prefix=f"threedeg-crash-{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}-",
+                                    suffix=".txt")
+        with os.fdopen(fd, "w", encoding="utf-8", errors="replace") as f:
+            f.write(f"threedeg {__version__}, Python {platform.python_version()}, {platform.platform()}\n")
+            f.write(f"command: {' '.join(sys.argv)}\n\n")
+            f.write("".join(traceback.format_exception(exc)))
+    except OSError as write_exc:
+        return f"internal error: {what} (the details could not be written: {write_exc.strerror or write_exc})"
+    return f"internal error: {what}, details in {name}"
 
 
 def _version(value: bool):
@@ -202,8 +288,12 @@ def demo(
 def main():
     try:
         app()
-    except BrokenPipeError:
-        sys.exit(0)
+    except OSError as exc:  # outside a command: --help or --version written to a full disk or a closed pipe
+        if exc.filename is None:
+            exc.filename = STDOUT_NAME
+        _silence(sys.stdout)
+        typer.echo(f"threedeg: {_os_error_line(exc)}", err=True)
+        sys.exit(EXIT_BAD_INPUT)
 
 
 if __name__ == "__main__":

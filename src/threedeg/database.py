@@ -43,6 +43,9 @@ from threedeg.refine import PreparedMap, RefineConfig
 
 FORMAT = "threedeg-place-database"
 FORMAT_VERSION = 1
+# One place's range image is 16 × 360 pixels and more; fewer map points than this cannot fill one with walls.
+MIN_MAP_POINTS = 1000
+MAX_DATABASE_BYTES = 16e9  # descriptors and poses of every place; beyond, the build would not fit in memory
 _ARRAYS = ("poses", "place_ids", "q", "w", "classes", "map_points", "floor_heights")
 
 
@@ -58,6 +61,38 @@ class DatabaseConfig:
     min_fov_overlap: float = 0.5
 
 
+
+
+def _check_build_size(model, positions: np.ndarray) -> None:
+    """Refuse, before any place is cut, a build whose arrays would be absurdly large (a trajectory of 10⁷ poses
+    makes ~ 230 GB of yaw features)."""
+    probe = model.describe(model.image(np.zeros((0, 3), np.float32)))
+    per_place = (probe.q[0].nbytes + probe.w[0].nbytes + 16 * 8 + 8 + 4
+                 + (probe.class_probs[0].nbytes if probe.class_probs is not None else 0))
+    total = len(positions) * per_place
+    if total <= MAX_DATABASE_BYTES:
+        return
+    path_m = float(np.linalg.norm(np.diff(positions, axis=0), axis=1).sum())
+    fits = max(1, int(MAX_DATABASE_BYTES // per_place))
+    raise InputError(f"{len(positions):,} places would make {total / 1e9:.0f} GB of descriptors (at most "
+                     f"{MAX_DATABASE_BYTES / 1e9:.0f} GB): keep fewer places with --spacing "
+                     f"(e.g. --spacing {max(0.1, path_m / fits):.2g} for this {path_m / 1e3:.3g} km trajectory)")
+
+
+def _check_places_in_map(points: np.ndarray, positions: np.ndarray, radius_m: float) -> None:
+    """Refuse a trajectory that does not lie in the map (another frame, other units): its places would be
+    empty images. A place is empty when no map point lies within the crop radius of it."""
+    from threedeg.partition import voxel_downsample
+
+    coarse = voxel_downsample(points, 1.0)  # the test is to the crop radius: a 1 m grid is exact enough
+    d, _ = cKDTree(coarse).query(positions, k=1, distance_upper_bound=radius_m)
+    empty = int(np.count_nonzero(~np.isfinite(d)))
+    if empty * 2 > len(positions):
+        n = len(positions)
+        which = f"none of its {n:,} places has a map point" if empty == n else \
+            f"{empty:,} of its {n:,} places have no map point"
+        raise InputError(f"the trajectory does not lie in the map: {which} within {radius_m:g} m (map and "
+                         "trajectory in different frames or units?)")
 
 
 def model_folder(model) -> Path:
@@ -200,10 +235,14 @@ class PlaceDatabase:
             pts = pts[finite]
         if len(pts) == 0:
             raise InputError("the map has no valid points")
+        if len(pts) < MIN_MAP_POINTS:
+            raise InputError(f"the map has {len(pts)} valid points; a map needs at least {MIN_MAP_POINTS:,}")
         if len(trajectory) == 0:
             raise InputError("the trajectory has no poses")
         keep = select_places(trajectory.positions, config.spacing_m)
         poses = np.ascontiguousarray(trajectory.poses[keep], dtype=np.float64)
+        _check_build_size(model, poses[:, :3, 3])
+        _check_places_in_map(pts, poses[:, :3, 3], config.partition.radius_m)
         partitioner = MapPartitioner(pts, lidar, config.partition)
 
         def place(pose: np.ndarray):

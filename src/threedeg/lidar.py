@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from threedeg.errors import InputError
+from threedeg.io.files import require_regular_file
 
 MAX_BEAMS = 1024
 MAX_COLUMNS = 65536
@@ -96,6 +97,7 @@ class LidarModel:
     @classmethod
     def from_file(cls, path: str | Path) -> LidarModel:
         path = Path(path)
+        require_regular_file(path)
         try:
             text = path.read_text()
         except (OSError, UnicodeDecodeError) as exc:

@@ -537,12 +537,17 @@ def cmd_locate(scan: Path, db: Path, top_k: int = 10, json_out: bool = False, co
     """``threedeg locate``: exit 0 localized, 1 not localized (the result is printed either way)."""
     from threedeg.config import load_settings
     from threedeg.io import read_points
+    from threedeg.io.lidar_detect import detect_lidar_or_none
+    from threedeg.lidar import PRESETS
 
     if top_k < 1:
         raise InputError(f"--top-k must be ≥ 1, not {top_k}")
     settings = load_settings(config)
     cloud = read_points(scan)
-    database = PlaceDatabase.load(db)
+    # As `run` does, a scan from another sensor than the database's is refused. One scan is judged only when it
+    # shows a known sensor: noise or a single beam in range makes up custom ones (a 36-beam VLP-16).
+    shown = detect_lidar_or_none([cloud])
+    database = PlaceDatabase.load(db, lidar=shown if shown is not None and shown.name in PRESETS else None)
     result = Relocalizer(database, settings).locate(cloud.xyz, top_k=top_k, source=str(scan))
     if json_out:
         print(json.dumps(result.to_json()))

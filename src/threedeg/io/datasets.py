@@ -23,6 +23,7 @@ import numpy as np
 
 from threedeg.errors import InputError
 from threedeg.io.bags import BagSource
+from threedeg.io.files import require_regular_file
 from threedeg.io.pointcloud import SUFFIXES, PointCloud, list_scans, read_points
 from threedeg.io.scan_source import Scan, ScanSource
 from threedeg.io.trajectory import Trajectory, read_trajectory
@@ -141,6 +142,7 @@ class SequenceSource(_FileListSource):
 def read_kitti_calib(path: Path) -> dict[str, np.ndarray]:
     """calib.txt: lines ``KEY: 12 numbers`` (3×4 row-major) → 4×4 matrices."""
     out: dict[str, np.ndarray] = {}
+    require_regular_file(path)
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
@@ -198,6 +200,7 @@ class KittiSource(_FileListSource):
         stamps = np.arange(len(files), dtype=float) * 0.1  # the HDL-64E spun at 10 Hz
         times = path / "times.txt"
         if times.exists():
+            require_regular_file(times)
             try:
                 t = np.loadtxt(times, dtype=float, ndmin=1)
             except ValueError:

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from threedeg.errors import InputError
+from threedeg.io.files import require_regular_file
 
 SUFFIXES = (".pcd", ".ply", ".bin", ".npy")
 
@@ -47,6 +48,7 @@ def read_points(path: str | Path, allow_empty: bool = False) -> PointCloud:
     readers = {".pcd": _read_pcd, ".ply": _read_ply, ".bin": _read_kitti_bin, ".npy": _read_npy}
     if suffix not in readers:
         raise InputError(f"{path}: unknown point-cloud format '{suffix}' (use {', '.join(SUFFIXES)})")
+    require_regular_file(path)
     try:
         data = path.read_bytes()
     except OSError as exc:

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from threedeg.errors import InputError
+from threedeg.io.files import require_regular_file
 from threedeg.io.pointcloud import PointCloud, atomic_write_bytes, list_scans, read_points, write_points
 from threedeg.io.trajectory import Trajectory, read_trajectory, write_tum
 
@@ -44,12 +45,7 @@ class Sequence:
         labels = None
         if (root / "labels.csv").exists():
             labels = _read_labels(root / "labels.csv", len(scan_paths))
-        meta = {}
-        if (root / "meta.json").exists():
-            try:
-                meta = json.loads((root / "meta.json").read_text())
-            except (json.JSONDecodeError, UnicodeDecodeError):
-                raise InputError(f"{root / 'meta.json'}: not valid JSON") from None
+        meta = _read_meta(root / "meta.json") if (root / "meta.json").exists() else {}
         if need_map and not (root / "map.pcd").exists():
             raise InputError(f"{root}: no map.pcd")
         if need_poses and (scan_poses is None or not scan_paths):
@@ -82,7 +78,22 @@ class Sequence:
         return resolve_lidar(None)
 
 
+def _read_meta(path: Path) -> dict:
+    require_regular_file(path)
+    try:
+        meta = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise InputError(f"{path}: not valid JSON") from None
+    if not isinstance(meta, dict):
+        raise InputError(f"{path}: expected a JSON object, not {type(meta).__name__}")
+    if "lidar" in meta and not isinstance(meta["lidar"], dict):
+        raise InputError(f"{path}: 'lidar' must be a LiDAR object (beams, fov_down_deg, …), "
+                         f"not {type(meta['lidar']).__name__}")
+    return meta
+
+
 def _read_labels(path: Path, n_scans: int) -> list[str]:
+    require_regular_file(path)
     try:
         with open(path, newline="") as f:
             rows = list(csv.reader(f))

@@ -32,6 +32,8 @@ def cmd_simulate(world: str, out: Path, seed: int = 0, lidar: str = "vlp16", pla
     from threedeg.sim.sequence import simulate_sequence
 
     out, preview = check_outputs(world, Path(out), lidar, preview)
+    if seed < 0:
+        raise InputError(f"--seed must be ≥ 0 (got {seed})")
     if scale is not None and not scale > 0:
         raise InputError(f"--scale must be positive (got {scale})")
     style = None
