@@ -218,3 +218,34 @@ def test_sigterm_mid_save_leaves_no_temporary_and_the_earlier_database(mymaps, t
         from threedeg.database import PlaceDatabase
 
         assert len(PlaceDatabase.load(out)) > 0
+
+
+def test_a_sigterm_during_the_swap_waits_for_it(tmp_path, monkeypatch):
+    """Between the two renames neither folder is in place: SIGTERM is held until the new one is."""
+    from threedeg.io import atomic, outputs
+
+    outputs.install_signal_cleanup()  # as the CLI does
+    if signal.getsignal(signal.SIGTERM) is not outputs._on_sigterm:
+        pytest.skip("the test runner handles SIGTERM itself")
+    monkeypatch.setattr(outputs, "_terminating", False)
+    dest = tmp_path / "out"
+    dest.mkdir()
+    (dest / "old.txt").write_text("old")
+    real_replace = os.replace
+    calls = []
+
+    def replace_then_signal(src, dst):  # SIGTERM arrives right after the first rename of the swap
+        real_replace(src, dst)
+        calls.append(dst)
+        if len(calls) == 1:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.05)
+
+    with pytest.raises(SystemExit) as exc:
+        with outputs.staged_dir(dest) as tmp:
+            (tmp / "new.txt").write_text("new")
+            monkeypatch.setattr(atomic.os, "replace", replace_then_signal)
+    assert exc.value.code == 128 + signal.SIGTERM
+    assert len(calls) == 2  # both renames ran before the signal was acted on
+    assert sorted(p.name for p in dest.iterdir()) == ["new.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no temp or trash folder left

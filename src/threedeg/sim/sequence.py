@@ -170,6 +170,136 @@ def _check_options(spacing: float, queries: int | None, query_offset_m: float | 
         raise InputError(f"--query-offset-m must be 0–20 m (got {query_offset_m})")
 
 
+@dataclass
+class _Terrain:
+    """What the trajectories are drawn on: the world, its ray caster, floor and roof heights, the mapping route."""
+
+    world: World
+    raycaster: Raycaster
+    floor_z: object
+    roof_z: object
+    legs: list
+    route: object  # trajectory.PathSamples along the legs
+    route_len: float
+
+
+def _apply_map_style(map_style, config: SequenceConfig):
+    """(the map style, or None for the default accumulation; the sequence config it implies)."""
+    if map_style is None:
+        return None, config
+    from threedeg.sim.map_styles import resolve_map_style
+
+    style = resolve_map_style(map_style)
+    if style.is_default:  # today's accumulation, at another voxel size if one was given
+        if style.voxel_m is not None:
+            config = replace(config, map_voxel_m=style.voxel_m)
+        return None, config
+    return style, replace(config, map_scan_step_m=style.step)
+
+
+def _query_poses(terrain: _Terrain, plat, other, streams, config: SequenceConfig, queries: int | None,
+                 query_offset_m: float | None, query_step: float, seed: int, place_poses: np.ndarray,
+                 t_next: float):
+    """Poses and times of the query scans, and how each traversal was made (meta.json's "queries")."""
+    world, route_len = terrain.world, terrain.route_len
+    n_trav = len(config.queries) if query_offset_m is None else 0
+    # Asked for a number of queries: shared out over the traversals, each spread along the whole route.
+    shares = (None if queries is None or not n_trav
+              else [queries // n_trav + (i < queries % n_trav) for i in range(n_trav)])
+    q_poses, q_times, q_meta = [], [], []
+    n_done = 0
+    if query_offset_m is not None:
+        from threedeg.sim.map_styles import offset_query_poses
+
+        n_q = queries if queries is not None else max(1, int(2 * route_len / query_step))
+        T, t, off = offset_query_poses(terrain.raycaster, terrain.route, plat, np.random.default_rng(
+            np.random.SeedSequence([seed, 6])), n_q, float(query_offset_m), place_poses, t_next)
+        q_meta.append({"name": "offset", "platform": plat.name, "max_offset_m": float(query_offset_m),
+                       "first_scan": 0, "scans": len(T), "off_trajectory_m": np.round(off, 3).tolist()})
+        q_poses.append(T)
+        q_times.append(t)
+    for qi, spec in enumerate(config.queries[:n_trav]):
+        if shares is not None and shares[qi] == 0:
+            continue
+        step = query_step if shares is None else max(0.2, route_len / (shares[qi] + 1))
+        rng_q = streams[3 + qi % 4]
+        start_off = float(rng_q.uniform(0.2, 0.8)) * step
+        # Shifted along the route by a fraction of a step, so that queries fall between places.
+        samples = _shift_samples(sample_route(world.graph, terrain.legs, step), start_off)
+        pq = other if spec.other_platform else plat
+        T, t = poses_along(samples, pq, rng_q, spec.offset_frac, config.query_wander_frac, terrain.floor_z,
+                           reverse=spec.reverse, t0=t_next, roof_z=terrain.roof_z)
+        if shares is not None:
+            T, t = T[:shares[qi]], t[:shares[qi]]
+        q_meta.append({"name": spec.name, "platform": pq.name, "reverse": spec.reverse,
+                       "offset_frac": spec.offset_frac, "first_scan": n_done, "scans": len(T),
+                       "step_m": round(step, 4)})
+        q_poses.append(T)
+        q_times.append(t)
+        n_done += len(T)
+        if len(t):
+            t_next = float(t[-1]) + 10.0
+    scan_poses = np.concatenate(q_poses) if q_poses else np.zeros((0, 4, 4))
+    scan_times = np.concatenate(q_times) if q_times else np.zeros(0)
+    return scan_poses, scan_times, q_meta
+
+
+def _render_map(style, terrain: _Terrain, farm, map_poses, map_t, seed: int, config: SequenceConfig,
+                map_noise: NoiseConfig, chunk: int, bar):
+    """The map cloud (the mapping scans accumulated at their SLAM-perturbed poses, or the style's own map), the
+    style's notes and its drift (None: the map is in the true frame)."""
+    if style is not None:
+        from threedeg.sim.map_styles import build_styled_map, drift_of
+
+        drift = drift_of(style, seed, map_poses)
+        advance = None if bar is None else (lambda n: bar[0].advance(bar[1], n))
+        map_cloud, style_info = build_styled_map(style, terrain.world, farm, map_poses, map_t, seed, terrain.floor_z,
+                                                 terrain.route_len,
+                                                 (config.map_pose_noise_m, config.map_pose_noise_deg), advance)
+        return map_cloud, style_info, drift
+    vmap = VoxelMap(config.map_voxel_m)
+    for start in range(0, len(map_poses), chunk):
+        idx = range(start, min(start + chunk, len(map_poses)))
+        scans = farm.scans(map_poses[idx.start:idx.stop], [(seed, 1, i) for i in idx], map_noise)
+        for i, sc in zip(idx, scans):
+            T_slam = _perturb(map_poses[i], scan_rng(seed, 2, i), config.map_pose_noise_m,
+                              config.map_pose_noise_deg)
+            vmap.add(sc.xyz.astype(np.float64) @ T_slam[:3, :3].T + T_slam[:3, 3], sc.fields["intensity"])
+        if bar is not None:
+            bar[0].advance(bar[1], len(idx))
+    return vmap.cloud(), {}, None
+
+
+def _render_queries(farm, scan_poses: np.ndarray, seed: int, chunk: int, bar) -> list:
+    scans = []
+    for start in range(0, len(scan_poses), chunk):
+        idx = range(start, min(start + chunk, len(scan_poses)))
+        scans += farm.scans(scan_poses[idx.start:idx.stop], [(seed, 3, i) for i in idx])
+        if bar is not None:
+            bar[0].advance(bar[1], len(idx))
+    return scans
+
+
+def _sequence_meta(world: World, seed: int, lid: LidarModel, plat, other, spacing: float, config: SequenceConfig,
+                   map_cloud, n_map_scans: int, map_step: float, n_places: int, route_len: float, q_meta, labels,
+                   style, style_info) -> dict:
+    meta = {
+        "world": world.name, "world_kind": world.kind, "seed": int(seed), "lidar": lid.to_dict(),
+        "platform": plat.name, "generator": GENERATOR, "spacing_m": float(spacing),
+        "label_thresholds": config.labels.to_dict(), "noise": config.noise.to_dict(),
+        "platforms": {p.name: p.to_dict() for p in (plat, other)},
+        "map": {"voxel_m": config.map_voxel_m, "points": len(map_cloud), "scans": n_map_scans,
+                "scan_step_m": round(map_step, 4), "places": n_places,
+                "pose_noise_m": config.map_pose_noise_m, "pose_noise_deg": config.map_pose_noise_deg,
+                "route_length_m": round(route_len, 2)},
+        "queries": q_meta, "label_counts": {k: labels.count(k) for k in ("straight", "junction", "turn")},
+        "world_info": world.info,
+    }
+    if style is not None:
+        meta["map"].update(voxel_m=style.voxel, style={**style.to_dict(), **style_info})
+    return meta
+
+
 def simulate_world(world: World, out: Path, *, seed: int = 0, lidar: str | LidarModel = "vlp16",
                    platform: str = "ground", spacing: float = 1.0, preview: Path | None = None,
                    queries: int | None = None, progress: bool = False,
@@ -183,17 +313,7 @@ def simulate_world(world: World, out: Path, *, seed: int = 0, lidar: str | Lidar
     other = PLATFORMS["aerial" if plat.name == "ground" else "ground"]
     _check_options(spacing, queries, query_offset_m)
     _check_out(Path(out))
-    style = None
-    if map_style is not None:
-        from threedeg.sim.map_styles import resolve_map_style
-
-        style = resolve_map_style(map_style)
-        if style.is_default:  # today's accumulation, at another voxel size if one was given
-            if style.voxel_m is not None:
-                config = replace(config, map_voxel_m=style.voxel_m)
-            style = None
-        else:
-            config = replace(config, map_scan_step_m=style.step)
+    style, config = _apply_map_style(map_style, config)
     preset = WORLD_PRESETS.get(world.name) if world.kind == "preset" else None
     map_step = config.map_scan_step_m or (preset.map_scan_step_m if preset else 1.0)
     query_step = config.query_step_m or (preset.query_step_m if preset else 2.0)
@@ -212,84 +332,22 @@ def simulate_world(world: World, out: Path, *, seed: int = 0, lidar: str | Lidar
         route = sample_route(world.graph, legs, map_step)
         if len(route.s) < 2:
             raise InputError(f"{world.name}: the drift graph is too short for a trajectory")
-        route_len = float(route.s[-1])
+        terrain = _Terrain(world, raycaster, floor_z, roof_z, legs, route, float(route.s[-1]))
         map_poses, map_t = poses_along(route, plat, streams[0], 0.0, config.map_wander_frac, floor_z,
                                        roof_z=roof_z)
         places = np.arange(0, len(map_poses), per_place)
         places = places[_thin_places(map_poses[places, :3, 3], 0.5 * spacing)]
-
         # Query traversals: poses first (cheap), scans after the map.
-        n_trav = len(config.queries) if query_offset_m is None else 0
-        # Asked for a number of queries: shared out over the traversals, each spread along the whole route.
-        shares = None if queries is None or not n_trav else [queries // n_trav + (i < queries % n_trav) for i in range(n_trav)]
-        q_poses, q_times, q_meta = [], [], []
-        t_next = float(map_t[-1]) + 10.0
-        n_done = 0
-        if query_offset_m is not None:
-            from threedeg.sim.map_styles import offset_query_poses
-
-            n_q = queries if queries is not None else max(1, int(2 * route_len / query_step))
-            T, t, off = offset_query_poses(raycaster, route, plat, np.random.default_rng(
-                np.random.SeedSequence([seed, 6])), n_q, float(query_offset_m), map_poses[places], t_next)
-            q_meta.append({"name": "offset", "platform": plat.name, "max_offset_m": float(query_offset_m),
-                           "first_scan": 0, "scans": len(T), "off_trajectory_m": np.round(off, 3).tolist()})
-            q_poses.append(T)
-            q_times.append(t)
-        for qi, spec in enumerate(config.queries[:n_trav]):
-            if shares is not None and shares[qi] == 0:
-                continue
-            step = query_step if shares is None else max(0.2, route_len / (shares[qi] + 1))
-            rng_q = streams[3 + qi % 4]
-            start_off = float(rng_q.uniform(0.2, 0.8)) * step
-            # Shifted along the route by a fraction of a step, so that queries fall between places.
-            samples = _shift_samples(sample_route(world.graph, legs, step), start_off)
-            pq = other if spec.other_platform else plat
-            T, t = poses_along(samples, pq, rng_q, spec.offset_frac, config.query_wander_frac, floor_z,
-                               reverse=spec.reverse, t0=t_next, roof_z=roof_z)
-            if shares is not None:
-                T, t = T[:shares[qi]], t[:shares[qi]]
-            q_meta.append({"name": spec.name, "platform": pq.name, "reverse": spec.reverse,
-                           "offset_frac": spec.offset_frac, "first_scan": n_done, "scans": len(T),
-                           "step_m": round(step, 4)})
-            q_poses.append(T)
-            q_times.append(t)
-            n_done += len(T)
-            if len(t):
-                t_next = float(t[-1]) + 10.0
-        scan_poses = np.concatenate(q_poses) if q_poses else np.zeros((0, 4, 4))
-        scan_times = np.concatenate(q_times) if q_times else np.zeros(0)
-
+        scan_poses, scan_times, q_meta = _query_poses(terrain, plat, other, streams, config, queries, query_offset_m,
+                                                      query_step, seed, map_poses[places], float(map_t[-1]) + 10.0)
         n_scans = len(map_poses) + len(scan_poses)
         workers = config.workers or (min(2, os.cpu_count() or 1) if n_scans > 300 else 1)
         bar = _progress(progress, n_scans, f"simulating {world.name}")
         farm = ScanFarm(world.mesh, lid, config.noise, albedo_seed=seed, workers=workers, batch=config.batch)
-        vmap = VoxelMap(config.map_voxel_m)
         chunk = max(config.batch * workers * 4, 32)
-        style_info, drift = {}, None
-        if style is not None:
-            from threedeg.sim.map_styles import build_styled_map, drift_of
-
-            drift = drift_of(style, seed, map_poses)
-            advance = None if bar is None else (lambda n: bar[0].advance(bar[1], n))
-            map_cloud, style_info = build_styled_map(style, world, farm, map_poses, map_t, seed, floor_z, route_len,
-                                                     (config.map_pose_noise_m, config.map_pose_noise_deg), advance)
-        for start in range(0, len(map_poses) if style is None else 0, chunk):
-            idx = range(start, min(start + chunk, len(map_poses)))
-            scans = farm.scans(map_poses[idx.start:idx.stop], [(seed, 1, i) for i in idx], map_noise)
-            for i, sc in zip(idx, scans):
-                T_slam = _perturb(map_poses[i], scan_rng(seed, 2, i), config.map_pose_noise_m,
-                                  config.map_pose_noise_deg)
-                vmap.add(sc.xyz.astype(np.float64) @ T_slam[:3, :3].T + T_slam[:3, 3], sc.fields["intensity"])
-            if bar is not None:
-                bar[0].advance(bar[1], len(idx))
-        if style is None:
-            map_cloud = vmap.cloud()
-        scans = []
-        for start in range(0, len(scan_poses), chunk):
-            idx = range(start, min(start + chunk, len(scan_poses)))
-            scans += farm.scans(scan_poses[idx.start:idx.stop], [(seed, 3, i) for i in idx])
-            if bar is not None:
-                bar[0].advance(bar[1], len(idx))
+        map_cloud, style_info, drift = _render_map(style, terrain, farm, map_poses, map_t, seed, config, map_noise,
+                                                   chunk, bar)
+        scans = _render_queries(farm, scan_poses, seed, chunk, bar)
         if bar is not None:
             bar[0].stop()
     finally:
@@ -303,20 +361,8 @@ def simulate_world(world: World, out: Path, *, seed: int = 0, lidar: str | Lidar
         truth_files = {"map_trajectory_truth.tum": (place_poses, map_t[places]),
                        "scans_truth.tum": (scan_poses, scan_times)}
         place_poses, scan_poses = drift.apply(place_poses), drift.apply(scan_poses)
-    meta = {
-        "world": world.name, "world_kind": world.kind, "seed": int(seed), "lidar": lid.to_dict(),
-        "platform": plat.name, "generator": GENERATOR, "spacing_m": float(spacing),
-        "label_thresholds": config.labels.to_dict(), "noise": config.noise.to_dict(),
-        "platforms": {p.name: p.to_dict() for p in (plat, other)},
-        "map": {"voxel_m": config.map_voxel_m, "points": len(map_cloud), "scans": len(map_poses),
-                "scan_step_m": round(map_step, 4), "places": len(places),
-                "pose_noise_m": config.map_pose_noise_m, "pose_noise_deg": config.map_pose_noise_deg,
-                "route_length_m": round(route_len, 2)},
-        "queries": q_meta, "label_counts": {k: labels.count(k) for k in ("straight", "junction", "turn")},
-        "world_info": world.info,
-    }
-    if style is not None:
-        meta["map"].update(voxel_m=style.voxel, style={**style.to_dict(), **style_info})
+    meta = _sequence_meta(world, seed, lid, plat, other, spacing, config, map_cloud, len(map_poses), map_step,
+                          len(places), terrain.route_len, q_meta, labels, style, style_info)
     _write_atomically(out, map_cloud, place_poses, map_t[places], scans, scan_poses, scan_times,
                       labels, place_labels, meta, preview, world, truth_files)
     return Path(out)

@@ -208,6 +208,49 @@ def _card_section(cfg: ClassifierFitConfig, train_names, val_names, before: dict
     return "\n".join(lines) + "\n"
 
 
+def _check_refit_inputs(rt, model_dir: Path, out: Path, train_dirs, val_dirs) -> None:
+    """Bad input before any work: a model without a classifier or weights, a used --out, no or foreign data."""
+    if rt.variant == "oreos":
+        raise InputError(f"{model_dir}: variant 'oreos' has no classifier (use 3deg or 3deg-eq)")
+    if "weights.safetensors" not in rt.files:
+        raise InputError(f"{model_dir}: no weights.safetensors to update")
+    if out.exists() and out.resolve() != model_dir.resolve() and (not out.is_dir() or any(out.iterdir())):
+        raise InputError(f"{out}: exists and is not empty; choose a new --out")
+    if not train_dirs:
+        raise InputError("classifier: give at least one training sequence folder")
+    for d in list(train_dirs) + list(val_dirs):
+        check_lidar(open_training_sequence(d), rt.lidar, f"the model in {model_dir}")
+
+
+def _mark_card_refitted(card: str, before: dict | None, after: dict) -> str:
+    """The model card with one line at its top saying the classifier was re-fitted and its new figure (the card's
+    own classifier figures are the replaced head's). A shipped card opens with why it ships, a paragraph that
+    paper_tables quotes: the line goes after that paragraph."""
+    title, _, rest = card.partition("\n")
+    was = "" if before is None else f" (was {before['macro_recall']:.3f})"
+    line = (f"**Classifier re-fitted on frozen q**: held-out macro recall {after['macro_recall']:.3f}{was}; "
+            "the figures below the settings are those of the original training, the last section those of "
+            "the re-fit.\n")
+    body = rest.lstrip("\n")
+    if not body.startswith("**Why this model ships**"):
+        return f"{title}\n\n{line}{rest}"
+    end = body.find("\n\n")
+    first, tail = (body, "") if end < 0 else (body[:end], body[end + 2:])
+    return f"{title}\n\n{first}\n\n{line}\n{tail}"
+
+
+def _refitted_config(config: dict, net, onnx_diff: float, refit: dict) -> dict:
+    """config.json of the re-fitted model (less its file hashes): the new head's sizes, its export check, and
+    the re-fit recorded beside the original training."""
+    config = {k: v for k, v in config.items() if k != "files"}
+    config["net"] = net.to_dict()
+    config["onnx_max_abs_diff"] = {**config.get("onnx_max_abs_diff", {}), "classifier.onnx": onnx_diff}
+    training = dict(config.get("training", {}))
+    training["classifier_refit"] = refit
+    config["training"] = training
+    return config
+
+
 def refit_classifier(model_dir: Path, train_dirs: Sequence[Path], out: Path, val_dirs: Sequence[Path] = (),
                      cfg: ClassifierFitConfig = ClassifierFitConfig(), cache_dir: Path | None = None,
                      log: Callable[[str], None] = print) -> dict:
@@ -222,16 +265,7 @@ def refit_classifier(model_dir: Path, train_dirs: Sequence[Path], out: Path, val
 
     model_dir, out = Path(model_dir), Path(out)
     rt = DescriptorModel.load(model_dir)
-    if rt.variant == "oreos":
-        raise InputError(f"{model_dir}: variant 'oreos' has no classifier (use 3deg or 3deg-eq)")
-    if "weights.safetensors" not in rt.files:
-        raise InputError(f"{model_dir}: no weights.safetensors to update")
-    if out.exists() and out.resolve() != model_dir.resolve() and (not out.is_dir() or any(out.iterdir())):
-        raise InputError(f"{out}: exists and is not empty; choose a new --out")
-    if not train_dirs:
-        raise InputError("classifier: give at least one training sequence folder")
-    for d in list(train_dirs) + list(val_dirs):
-        check_lidar(open_training_sequence(d), rt.lidar, f"the model in {model_dir}")
+    _check_refit_inputs(rt, model_dir, out, train_dirs, val_dirs)
     rt.set_threads(cfg.threads)
     t0 = time.perf_counter()
     rolls = cfg.yaw_rolls if cfg.yaw_rolls is not None else (0 if rt.variant == "3deg-eq" else 4)
@@ -270,30 +304,14 @@ def refit_classifier(model_dir: Path, train_dirs: Sequence[Path], out: Path, val
         card = (model_dir / "MODEL_CARD.md").read_text() if (model_dir / "MODEL_CARD.md").exists() else \
             f"# threedeg model — variant `{rt.variant}`\n"
         if after is not None:  # the card's own classifier figure is the replaced head's: say so at the top
-            title, _, rest = card.partition("\n")
-            was = "" if before is None else f" (was {before['macro_recall']:.3f})"
-            line = (f"**Classifier re-fitted on frozen q**: held-out macro recall {after['macro_recall']:.3f}{was}; "
-                    "the figures below the settings are those of the original training, the last section those of "
-                    "the re-fit.\n")
-            body = rest.lstrip("\n")
-            if body.startswith("**Why this model ships**"):  # a shipped card opens with why (paper_tables quotes it)
-                end = body.find("\n\n")
-                first, tail = (body, "") if end < 0 else (body[:end], body[end + 2:])
-                card = f"{title}\n\n{first}\n\n{line}\n{tail}"
-            else:
-                card = f"{title}\n\n{line}{rest}"
+            card = _mark_card_refitted(card, before, after)
         card += _card_section(cfg, train_q.names, [] if val_q is None else
                               [n for n in (Path(d).name for d in val_dirs)], before, after, seconds, model_dir, rolls)
         (tmp / "MODEL_CARD.md").write_text(card)
-        config = {k: v for k, v in config.items() if k != "files"}
-        config["net"] = net.to_dict()
-        config["onnx_max_abs_diff"] = {**config.get("onnx_max_abs_diff", {}), "classifier.onnx": diff}
-        training = dict(config.get("training", {}))
-        training["classifier_refit"] = {"config": {**cfg.to_dict(), "yaw_rolls": rolls}, "train": train_q.names,
-                                        "val": [Path(d).name for d in val_dirs], "seconds": round(seconds, 2),
-                                        "loss_curve": curve, "before": before, "after": after}
-        config["training"] = training
-        write_manifest(tmp, config)
+        refit = {"config": {**cfg.to_dict(), "yaw_rolls": rolls}, "train": train_q.names,
+                 "val": [Path(d).name for d in val_dirs], "seconds": round(seconds, 2), "loss_curve": curve,
+                 "before": before, "after": after}
+        write_manifest(tmp, _refitted_config(config, net, diff, refit))
         DescriptorModel.load(tmp)  # the folder loads, hashes and all
         if val_q is not None:  # the exported head scores what the trained one did
             import onnxruntime as ort
