@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 from robust_cli import assert_refused, cli
 
+from threedeg.io.outputs import check_output_dir
 from threedeg.model.runtime import DEFAULT_MODEL_DIR
 
 
@@ -249,3 +250,45 @@ def test_a_sigterm_during_the_swap_waits_for_it(tmp_path, monkeypatch):
     assert len(calls) == 2  # both renames ran before the signal was acted on
     assert sorted(p.name for p in dest.iterdir()) == ["new.txt"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no temp or trash folder left
+
+
+def test_each_kind_knows_its_own_earlier_output_and_no_other(tmp_path):
+    """The markers: a folder of one kind is accepted as that kind's output and refused as every other's."""
+    import json
+
+    from threedeg.errors import InputError
+    from threedeg.io.outputs import KINDS, write_marker
+
+    def folder(name, files):
+        f = tmp_path / name
+        f.mkdir()
+        for rel, text in files.items():
+            (f / rel).parent.mkdir(parents=True, exist_ok=True)
+            (f / rel).write_text(text)
+        return f
+
+    made = {
+        "database": folder("db", {"database.json": json.dumps({"format": "threedeg-place-database"})}),
+        "model": folder("model", {"config.json": json.dumps({"format_version": 1, "variant": "3deg-eq",
+                                                             "files": {}})}),
+        "simulate": folder("sim", {"meta.json": json.dumps({"generator": "threedeg.sim 0.1.0"})}),
+        "import": folder("imp", {"meta.json": json.dumps({"generator": "threedeg import 1"})}),
+        "report": folder("report", {"index.md": "# report"}),
+        "demo": folder("demo", {"summary.json": "{}"}),
+    }
+    write_marker(made["report"], "report")
+    write_marker(made["demo"], "demo")
+    made["stopped training"] = folder("stopped", {"checkpoint/state.json": "{}"})
+    for name, path in made.items():
+        mine = "model" if name == "stopped training" else name
+        for kind in KINDS:
+            if kind == mine:
+                assert check_output_dir(path, kind) == path
+            else:
+                with pytest.raises(InputError, match="not an empty folder or an earlier"):
+                    check_output_dir(path, kind)
+    fifo = tmp_path / "fifo-db"
+    fifo.mkdir()
+    os.mkfifo(fifo / "database.json")  # a marker that is no regular file is not read (it would block)
+    with pytest.raises(InputError, match="not an empty folder"):
+        check_output_dir(fifo, "database")
