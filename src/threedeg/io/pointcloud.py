@@ -123,7 +123,8 @@ _PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("U", 1): "u1", ("U", 2): "u2", ("
               ("U", 8): "u8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8"}
 
 
-def _read_pcd(data: bytes) -> PointCloud:
+def _pcd_header(data: bytes) -> tuple[dict[str, list[str]], int]:
+    """The header's lines as {KEY: values}, and where the data starts."""
     header: dict[str, list[str]] = {}
     pos = 0
     while True:
@@ -143,6 +144,11 @@ def _read_pcd(data: bytes) -> PointCloud:
     for k in ("FIELDS", "SIZE", "TYPE", "DATA"):
         if k not in header:
             raise InputError(f"PCD header has no {k} line")
+    return header, pos
+
+
+def _pcd_layout(header: dict[str, list[str]]):
+    """(field names, each padding field renamed apart; (numpy type, count) per field; counts; points)."""
     names = header["FIELDS"]
     n_fields = len(names)
     sizes = [int(s) for s in header["SIZE"]]
@@ -164,57 +170,78 @@ def _read_pcd(data: bytes) -> PointCloud:
     uniq = []
     for i, n in enumerate(names):
         uniq.append(n if n != "_" and n not in uniq else f"_pad{i}")
+    return uniq, dtypes, counts, n_points
+
+
+def _pcd_ascii(body: bytes, uniq, dtypes, counts, n_points: int) -> dict[str, np.ndarray]:
+    text = body.decode("ascii").split("\n")
+    rows = [ln for ln in (t.strip() for t in text) if ln]
+    width = sum(counts)
+    if len(rows) < n_points:
+        raise InputError(f"header says {n_points} points, the file holds {len(rows)}")
+    rows = rows[:n_points]
+    try:
+        table = np.array([r.split() for r in rows], dtype=np.float64) if rows else np.zeros((0, width))
+    except ValueError:
+        raise InputError("PCD ascii data: a row is not numeric or has the wrong number of values") from None
+    if table.ndim != 2 or table.shape[1] != width:
+        raise InputError(f"PCD ascii data: rows should have {width} values")
+    cols: dict[str, np.ndarray] = {}
+    off = 0
+    for n, (dt, c) in zip(uniq, dtypes):
+        cols[n] = table[:, off].astype(dt)
+        off += c
+    return cols
+
+
+def _pcd_binary(body: bytes, uniq, dtypes, n_points: int) -> dict[str, np.ndarray]:
+    rec = np.dtype([(n, "<" + dt, (c,)) if c > 1 else (n, "<" + dt) for n, (dt, c) in zip(uniq, dtypes)])
+    need = rec.itemsize * n_points
+    if len(body) < need:
+        raise InputError(f"header says {n_points} points ({need} bytes), the file holds {len(body)} bytes")
+    arr = np.frombuffer(body, dtype=rec, count=n_points)
+    return {n: (arr[n] if arr[n].ndim == 1 else arr[n][:, 0]) for n in uniq}
+
+
+def _pcd_compressed(body: bytes, uniq, dtypes, n_points: int) -> dict[str, np.ndarray]:
+    import lzf
+
+    if len(body) < 8:
+        raise InputError("binary_compressed data shorter than its 8-byte size header")
+    comp_size, raw_size = np.frombuffer(body[:8], dtype="<u4")
+    expected = sum(np.dtype(dt).itemsize * c for dt, c in dtypes) * n_points
+    if raw_size != expected:
+        raise InputError(f"header says {n_points} points ({expected} bytes), compressed block holds {raw_size}")
+    if len(body) < 8 + comp_size:
+        raise InputError("compressed block is truncated")
+    # LZF turns at most 3 input bytes into 264 output bytes (a maximal back-reference), so a larger
+    # stated size is a lie; refusing it keeps a 100-byte file from allocating gigabytes.
+    if raw_size > 88 * int(comp_size) + 32:
+        raise InputError(f"compressed block of {comp_size} bytes cannot hold the stated {raw_size} bytes")
+    raw = lzf.decompress(bytes(body[8:8 + comp_size]), int(raw_size)) if raw_size else b""
+    if raw is None or len(raw) != raw_size:
+        raise InputError("compressed block does not decompress to its stated size")
+    cols: dict[str, np.ndarray] = {}
+    off = 0
+    for n, (dt, c) in zip(uniq, dtypes):
+        nbytes = np.dtype(dt).itemsize * c * n_points
+        col = np.frombuffer(raw, dtype="<" + dt, count=c * n_points, offset=off).reshape(n_points, c)
+        cols[n] = col[:, 0]
+        off += nbytes
+    return cols
+
+
+def _read_pcd(data: bytes) -> PointCloud:
+    header, pos = _pcd_header(data)
+    uniq, dtypes, counts, n_points = _pcd_layout(header)
     kind = header["DATA"][0].lower()
     body = data[pos:]
-    cols: dict[str, np.ndarray] = {}
     if kind == "ascii":
-        text = body.decode("ascii").split("\n")
-        rows = [ln for ln in (t.strip() for t in text) if ln]
-        width = sum(counts)
-        if len(rows) < n_points:
-            raise InputError(f"header says {n_points} points, the file holds {len(rows)}")
-        rows = rows[:n_points]
-        try:
-            table = np.array([r.split() for r in rows], dtype=np.float64) if rows else np.zeros((0, width))
-        except ValueError:
-            raise InputError("PCD ascii data: a row is not numeric or has the wrong number of values") from None
-        if table.ndim != 2 or table.shape[1] != width:
-            raise InputError(f"PCD ascii data: rows should have {width} values")
-        off = 0
-        for n, (dt, c) in zip(uniq, dtypes):
-            cols[n] = table[:, off].astype(dt)
-            off += c
+        cols = _pcd_ascii(body, uniq, dtypes, counts, n_points)
     elif kind == "binary":
-        rec = np.dtype([(n, "<" + dt, (c,)) if c > 1 else (n, "<" + dt) for n, (dt, c) in zip(uniq, dtypes)])
-        need = rec.itemsize * n_points
-        if len(body) < need:
-            raise InputError(f"header says {n_points} points ({need} bytes), the file holds {len(body)} bytes")
-        arr = np.frombuffer(body, dtype=rec, count=n_points)
-        cols = {n: (arr[n] if arr[n].ndim == 1 else arr[n][:, 0]) for n in uniq}
+        cols = _pcd_binary(body, uniq, dtypes, n_points)
     elif kind == "binary_compressed":
-        import lzf
-
-        if len(body) < 8:
-            raise InputError("binary_compressed data shorter than its 8-byte size header")
-        comp_size, raw_size = np.frombuffer(body[:8], dtype="<u4")
-        expected = sum(np.dtype(dt).itemsize * c for dt, c in dtypes) * n_points
-        if raw_size != expected:
-            raise InputError(f"header says {n_points} points ({expected} bytes), compressed block holds {raw_size}")
-        if len(body) < 8 + comp_size:
-            raise InputError("compressed block is truncated")
-        # LZF turns at most 3 input bytes into 264 output bytes (a maximal back-reference), so a larger
-        # stated size is a lie; refusing it keeps a 100-byte file from allocating gigabytes.
-        if raw_size > 88 * int(comp_size) + 32:
-            raise InputError(f"compressed block of {comp_size} bytes cannot hold the stated {raw_size} bytes")
-        raw = lzf.decompress(bytes(body[8:8 + comp_size]), int(raw_size)) if raw_size else b""
-        if raw is None or len(raw) != raw_size:
-            raise InputError("compressed block does not decompress to its stated size")
-        off = 0
-        for n, (dt, c) in zip(uniq, dtypes):
-            nbytes = np.dtype(dt).itemsize * c * n_points
-            col = np.frombuffer(raw, dtype="<" + dt, count=c * n_points, offset=off).reshape(n_points, c)
-            cols[n] = col[:, 0]
-            off += nbytes
+        cols = _pcd_compressed(body, uniq, dtypes, n_points)
     else:
         raise InputError(f"PCD DATA '{kind}' is not ascii, binary or binary_compressed")
     names_clean = [n for n in uniq if not n.startswith("_pad")]
