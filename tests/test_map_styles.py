@@ -18,7 +18,7 @@ from threedeg.io.trajectory import read_trajectory
 from threedeg.lidar import PRESETS, LidarModel
 from threedeg.sim import simulate_sequence
 from threedeg.sim.map_styles import DriftField, resolve_map_style, voxel_centroids
-from threedeg.sim.sequence import _voxel_keys
+from threedeg.sim.slam_map import voxel_keys as _voxel_keys
 
 FAST_LIDAR = LidarModel("vlp16-fast", 16, -15.0, 15.0, 450, 0.3, 100.0, PRESETS["vlp16"].elevations_deg)
 # sha256 over `sha256sum` lines of every file of `threedeg simulate tiny-tunnel --seed 0`, recorded before map

@@ -36,6 +36,7 @@ from scipy.spatial.transform import Rotation
 
 from threedeg.errors import InputError
 from threedeg.io.pointcloud import PointCloud
+from threedeg.sim.slam_map import VoxelMap, perturb_pose
 
 MAP_STYLES = ("default", "voxel-centroid", "slam", "scanned")
 
@@ -127,8 +128,6 @@ def _check(s: MapStyle) -> None:
 # ---------------------------------------------------------------------------------------------- voxel map
 def voxel_centroids(xyz: np.ndarray, intensity: np.ndarray, voxel_m: float) -> PointCloud:
     """One point per occupied voxel (a grid anchored at the origin): the mean of its points and intensities."""
-    from threedeg.sim.sequence import VoxelMap
-
     vm = VoxelMap(voxel_m)
     vm.add(np.asarray(xyz, dtype=np.float64), np.asarray(intensity, dtype=np.float64))
     return vm.cloud()
@@ -333,7 +332,6 @@ def build_styled_map(style: MapStyle, world, farm, map_poses: np.ndarray, map_t:
     """The map of a non-default style from the true mapping poses, and what was drawn for it (meta).
     ``pose_noise``: σ (m, °) of each scan's own registration error on top of the drift."""
     from threedeg.sim.raycast import scan_rng
-    from threedeg.sim.sequence import _perturb
 
     streams = [np.random.default_rng(s) for s in np.random.SeedSequence([seed, 5]).spawn(4)]
     info: dict = {}
@@ -350,8 +348,6 @@ def build_styled_map(style: MapStyle, world, farm, map_poses: np.ndarray, map_t:
         ghosts = make_ghosts(streams[0], map_poses, map_t, style.ghosts_per_100m, route_m, floor_z)
         info["ghosts"] = [g.to_dict() for g in ghosts]
         slam = drift.apply(map_poses) if drift is not None else map_poses
-        from threedeg.sim.sequence import VoxelMap
-
         vmap = VoxelMap(style.voxel)
         chunk = 64
         for start in range(0, len(map_poses), chunk):
@@ -364,7 +360,7 @@ def build_styled_map(style: MapStyle, world, farm, map_poses: np.ndarray, map_t:
                 xyz = xyz.astype(np.float64)
                 if style.name == "slam" and i + 1 < len(map_poses):
                     xyz = blur_points(xyz, map_poses[i], map_poses[i + 1], float(map_t[i + 1] - map_t[i]), style)
-                T = _perturb(slam[i], scan_rng(seed, 13, i), *pose_noise)
+                T = perturb_pose(slam[i], scan_rng(seed, 13, i), *pose_noise)
                 vmap.add(xyz @ T[:3, :3].T + T[:3, 3], inten)
             if progress is not None:
                 progress(len(idx))

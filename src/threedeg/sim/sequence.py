@@ -17,16 +17,15 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from threedeg import __version__
 from threedeg.errors import InputError
 from threedeg.io.outputs import check_output_dir, staged_dir
-from threedeg.io.pointcloud import PointCloud
 from threedeg.io.sequence import write_sequence
 from threedeg.lidar import LidarModel, resolve_lidar
 from threedeg.sim.labels import LabelConfig, label_positions
 from threedeg.sim.raycast import NoiseConfig, Raycaster, ScanFarm, scan_rng
+from threedeg.sim.slam_map import VoxelMap, perturb_pose
 from threedeg.sim.trajectory import PLATFORMS, coverage_route, poses_along, resolve_platform, sample_route
 from threedeg.sim.worlds import WORLD_PRESETS, World, load_world
 
@@ -61,50 +60,6 @@ class SequenceConfig:
     workers: int = 0
     batch: int = 8  # scans per Embree call
     max_route_m: float | None = None  # mesh worlds: the world's own default
-
-
-def _voxel_keys(p: np.ndarray, voxel: float) -> np.ndarray:
-    k = np.floor(p / voxel).astype(np.int64) + (1 << 20)
-    return (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
-
-
-class VoxelMap:
-    """Accumulates points into voxel centroids (exact incremental means: sums and counts per voxel)."""
-
-    def __init__(self, voxel_m: float):
-        self.voxel = voxel_m
-        self.keys = np.zeros(0, dtype=np.int64)
-        self.sums = np.zeros((0, 4))
-        self.counts = np.zeros(0, dtype=np.int64)
-        self._pending: list[tuple[np.ndarray, np.ndarray]] = []
-        self._pending_n = 0
-
-    def add(self, xyz: np.ndarray, intensity: np.ndarray) -> None:
-        self._pending.append((xyz.astype(np.float64), intensity.astype(np.float64)))
-        self._pending_n += len(xyz)
-        if self._pending_n > 2_000_000:
-            self._flush()
-
-    def _flush(self) -> None:
-        if not self._pending:
-            return
-        xyz = np.concatenate([p[0] for p in self._pending])
-        inten = np.concatenate([p[1] for p in self._pending])
-        self._pending, self._pending_n = [], 0
-        keys = np.concatenate([self.keys, _voxel_keys(xyz, self.voxel)])
-        vals = np.concatenate([self.sums, np.column_stack([xyz, inten])])
-        cnt = np.concatenate([self.counts, np.ones(len(xyz), dtype=np.int64)])
-        uniq, inv = np.unique(keys, return_inverse=True)
-        sums = np.zeros((len(uniq), 4))
-        for k in range(4):
-            sums[:, k] = np.bincount(inv, weights=vals[:, k], minlength=len(uniq))
-        self.keys, self.sums, self.counts = uniq, sums, np.bincount(inv, weights=cnt, minlength=len(uniq)
-                                                                      ).astype(np.int64)
-
-    def cloud(self) -> PointCloud:
-        self._flush()
-        mean = self.sums / np.maximum(self.counts, 1)[:, None]
-        return PointCloud(mean[:, :3].astype(np.float32), {"intensity": mean[:, 3].astype(np.float32)})
 
 
 def _floor_function(raycaster: Raycaster):
@@ -149,16 +104,6 @@ def _progress(enabled: bool, total: int, description: str):
     prog.start()
     task = prog.add_task(description, total=total)
     return prog, task
-
-
-def _perturb(T: np.ndarray, rng: np.random.Generator, sigma_m: float, sigma_deg: float) -> np.ndarray:
-    if sigma_m <= 0 and sigma_deg <= 0:
-        return T
-    out = T.copy()
-    rot = Rotation.from_rotvec(np.radians(sigma_deg) * rng.normal(0, 1, 3))
-    out[:3, :3] = rot.as_matrix() @ T[:3, :3]
-    out[:3, 3] += sigma_m * rng.normal(0, 1, 3)
-    return out
 
 
 def _check_options(spacing: float, queries: int | None, query_offset_m: float | None = None) -> None:
@@ -262,8 +207,8 @@ def _render_map(style, terrain: _Terrain, farm, map_poses, map_t, seed: int, con
         idx = range(start, min(start + chunk, len(map_poses)))
         scans = farm.scans(map_poses[idx.start:idx.stop], [(seed, 1, i) for i in idx], map_noise)
         for i, sc in zip(idx, scans):
-            T_slam = _perturb(map_poses[i], scan_rng(seed, 2, i), config.map_pose_noise_m,
-                              config.map_pose_noise_deg)
+            T_slam = perturb_pose(map_poses[i], scan_rng(seed, 2, i), config.map_pose_noise_m,
+                                  config.map_pose_noise_deg)
             vmap.add(sc.xyz.astype(np.float64) @ T_slam[:3, :3].T + T_slam[:3, 3], sc.fields["intensity"])
         if bar is not None:
             bar[0].advance(bar[1], len(idx))
