@@ -17,14 +17,14 @@ Options of the non-default styles: ``--ghosts N`` people and vehicles per 100 m 
 swept along short paths while the map is made: in the map, not in the query scans); ``--unmapped N`` patches
 per 100 m where the map has no points (a region the mapping run never saw, or cropped).
 
-Drift and the ground truth. The SLAM's map is the world seen through its drifting pose estimates: a scan made
-at true pose T from position p lands in the map with pose E(p)·T, where E(p) = (yaw ψ(p) about the sensor, then
-a shift t(p)) is a smooth field over space, zero at the first mapping pose (the SLAM's origin). Because E is a
-field of position, not of time, a drift mapped twice (into a dead end and back, round a loop) is mapped the same
-both times, as a LIO that registers to its own map does. The map trajectory written is the SLAM's estimate
-E(p_k)·T_k; a query's ground truth is E(p)·T at the query's own position — the pose that aligns its scan with the
-drifted map around it (the map there was made by scans whose E differs from E(p) by the field's gradient only).
-The true poses are written beside: ``map_trajectory_truth.tum`` and ``scans_truth.tum``.
+Drift and the ground truth. The SLAM's pose error is a smooth field over space, E(p) = (yaw ψ(p) about p, then a
+shift t(p)), zero at the first mapping pose (the SLAM's origin). The map is the world deformed by it: a world
+point moves with the error of the mapping pose nearest to it (``DriftAnchors``), as a LIO that registers each scan
+to its own map keeps a wall where it first mapped it. Because E is a field of position, not of time, a drift
+mapped twice (into a dead end and back, round a loop) is mapped the same both times. The map trajectory written
+is the SLAM's estimate E(p_k)·T_k; a query's ground truth is E(p)·T at the query's own position — the pose that
+aligns its scan with the drifted map around it (farther out the map is deformed by the field's gradient, as a
+drifted map is). The true poses are written beside: ``map_trajectory_truth.tum`` and ``scans_truth.tum``.
 """
 
 from __future__ import annotations
@@ -176,6 +176,35 @@ class DriftField:
         out = T.copy()
         out[:, :3, :3] = Rotation.from_euler("z", yaw[:, None]).as_matrix() @ T[:, :3, :3]
         out[:, :3, 3] = T[:, :3, 3] + shift
+        return out
+
+
+class DriftAnchors:
+    """Where the drift field puts map points: each world point moves with the pose error of the mapping pose
+    nearest to it (its anchor a: x → a + t(a) + R(ψ(a))(x − a)), as a LIO that registers every scan to its own
+    map keeps a wall where it first mapped it — the map is a smooth deformation of the world, its walls not
+    doubled by the drift between the scans that saw them. Anchors are looked up per 0.5 m cell (steps of the
+    field's gradient × 0.5 m between cells, under a centimetre at the default rates)."""
+
+    def __init__(self, field: DriftField, positions: np.ndarray, cell_m: float = 0.5):
+        from scipy.spatial import cKDTree
+
+        self.positions = np.asarray(positions, dtype=np.float64)
+        self.shift, self.yaw = field.at(self.positions)
+        self.tree = cKDTree(self.positions)
+        self.cell = cell_m
+
+    def apply(self, xyz: np.ndarray) -> np.ndarray:
+        keys = np.floor(xyz / self.cell).astype(np.int64)
+        cells, inv = np.unique(keys, axis=0, return_inverse=True)
+        idx = self.tree.query((cells + 0.5) * self.cell)[1][inv.reshape(-1)]
+        a = self.positions[idx]
+        d = xyz - a
+        c, s = np.cos(self.yaw[idx]), np.sin(self.yaw[idx])
+        out = a + self.shift[idx]
+        out[:, 0] += c * d[:, 0] - s * d[:, 1]
+        out[:, 1] += s * d[:, 0] + c * d[:, 1]
+        out[:, 2] += d[:, 2]
         return out
 
 
@@ -347,7 +376,7 @@ def build_styled_map(style: MapStyle, world, farm, map_poses: np.ndarray, map_t:
     else:
         ghosts = make_ghosts(streams[0], map_poses, map_t, style.ghosts_per_100m, route_m, floor_z)
         info["ghosts"] = [g.to_dict() for g in ghosts]
-        slam = drift.apply(map_poses) if drift is not None else map_poses
+        anchor = None if drift is None else DriftAnchors(drift, map_poses[:, :3, 3])
         vmap = VoxelMap(style.voxel)
         chunk = 64
         for start in range(0, len(map_poses), chunk):
@@ -360,8 +389,9 @@ def build_styled_map(style: MapStyle, world, farm, map_poses: np.ndarray, map_t:
                 xyz = xyz.astype(np.float64)
                 if style.name == "slam" and i + 1 < len(map_poses):
                     xyz = blur_points(xyz, map_poses[i], map_poses[i + 1], float(map_t[i + 1] - map_t[i]), style)
-                T = perturb_pose(slam[i], scan_rng(seed, 13, i), *pose_noise)
-                vmap.add(xyz @ T[:3, :3].T + T[:3, 3], inten)
+                T = perturb_pose(map_poses[i], scan_rng(seed, 13, i), *pose_noise)
+                xyz = xyz @ T[:3, :3].T + T[:3, 3]
+                vmap.add(xyz if anchor is None else anchor.apply(xyz), inten)
             if progress is not None:
                 progress(len(idx))
         cloud = vmap.cloud()
