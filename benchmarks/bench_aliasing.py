@@ -45,7 +45,6 @@ import numpy as np
 
 # In the shared data folder (threedeg.sim.data_root: --data-root, else $THREEDEG_DATA, else ../shared/data).
 PITTSBURGH = "mines/pittsburgh/pittsburgh_mine.dae"
-OK_M, OK_DEG = 0.5, 5.0
 # Extra gates tried on the accepted poses: (signal, keep if ≥ or <, thresholds).
 GATES = [("fitness", "≥", (0.8, 0.9, 0.93, 0.95)), ("rmse", "<", (0.04, 0.035, 0.03)),
          ("lambda_min", "≥", (0.005, 0.02, 0.05, 0.1)), ("ambiguity", "<", (0.98, 0.95, 0.9))]
@@ -110,7 +109,7 @@ def ambiguity(reloc, obs, res, top_k: int, others: int = 5) -> float:
     for rank in range(min(others, len(idx))):
         for h in (yaws[rank], yaws[rank] + np.pi):
             out = refine(reloc.prepared, scan, db.poses[idx[rank]] @ yaw_pose(h), float(dist[rank]), cfg,
-                         verification=reloc.verification, min_fitness=reloc.min_fitness)
+                         verification=reloc.verification)
             if not out.verification.accepted:
                 continue
             dt, dr = relative_pose_error(out.pose, res.pose)
@@ -121,15 +120,16 @@ def ambiguity(reloc, obs, res, top_k: int, others: int = 5) -> float:
 
 def run_world(world: str, work: Path, queries: int, top_k: int, seed: int, data_root: Path | None = None
               ) -> tuple[dict, list[dict]]:
-    from threedeg.database import PlaceDatabase
+    from threedeg.evaluate.metrics import is_success
     from threedeg.io.sequence import Sequence
+    from threedeg.pipeline import build_database
     from threedeg.refine import prepare_scan, relative_pose_error
     from threedeg.relocalize import Relocalizer
 
     t0 = time.perf_counter()
     seq = Sequence.open(simulate(world, work, queries, seed, data_root), need_map=True, need_poses=True)
     t_sim = time.perf_counter() - t0
-    db = PlaceDatabase.build(seq.map.xyz, seq.map_trajectory, lidar=seq.lidar)
+    db = build_database(seq.map.xyz, seq.map_trajectory, lidar=seq.lidar)
     reloc = Relocalizer(db)
     t_db = time.perf_counter() - t0 - t_sim
     rows = []
@@ -142,7 +142,7 @@ def run_world(world: str, work: Path, queries: int, top_k: int, seed: int, data_
             scan = prepare_scan(obs.points, reloc.refine_config)
             moved = scan.points @ res.pose[:3, :3].T + res.pose[:3, 3]
             lam, axis = hessian_lambda_min(reloc.prepared, moved, reloc.verification.inlier_m)
-            row.update(err_m=round(dt, 3), err_deg=round(dr, 2), correct=bool(dt <= OK_M and dr <= OK_DEG),
+            row.update(err_m=round(dt, 3), err_deg=round(dr, 2), correct=bool(is_success(dt, dr)),
                        fitness=round(res.fitness, 4), rmse=round(res.rmse, 4), lambda_min=round(lam, 5),
                        weak_axis=axis, ambiguity=round(ambiguity(reloc, obs, res, top_k), 4))
         rows.append(row)

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-SUCCESS_M, SUCCESS_DEG = 0.5, 5.0
+from threedeg.evaluate.metrics import is_success
 
 
 def _peak_rss_mb() -> float:
@@ -30,15 +30,16 @@ def _peak_rss_mb() -> float:
 
 
 def phase_build(seq_dir: Path, db_dir: Path, threads: int) -> dict:
-    from threedeg.database import PlaceDatabase, load_model
+    from threedeg.database import load_model
     from threedeg.io.sequence import Sequence
+    from threedeg.pipeline import build_database
 
     seq = Sequence.open(seq_dir, need_map=True)
     model = load_model(None)
     model.set_threads(threads)
     cloud = seq.map.xyz
     t, c = time.perf_counter(), time.process_time()
-    db = PlaceDatabase.build(cloud, seq.map_trajectory, model, lidar=seq.lidar)
+    db = build_database(cloud, seq.map_trajectory, model, lidar=seq.lidar)
     build_s = time.perf_counter() - t
     build_cpu_s = time.process_time() - c
     db.save(db_dir)
@@ -49,10 +50,10 @@ def phase_build(seq_dir: Path, db_dir: Path, threads: int) -> dict:
 
 
 def phase_locate(seq_dir: Path, db_dir: Path, threads: int, top_k: int, refiner: str, limit: int) -> dict:
+    from threedeg.config import Settings
     from threedeg.database import PlaceDatabase
     from threedeg.io.sequence import Sequence
     from threedeg.refine import relative_pose_error
-    from threedeg.config import Settings
     from threedeg.relocalize import Relocalizer
 
     seq = Sequence.open(seq_dir, need_poses=True)
@@ -76,7 +77,7 @@ def phase_locate(seq_dir: Path, db_dir: Path, threads: int, top_k: int, refiner:
             missed += 1
             continue
         dt, dr = relative_pose_error(res.pose, seq.scan_poses.poses[i])
-        if dt < SUCCESS_M and dr < SUCCESS_DEG:
+        if is_success(dt, dr):
             ok += 1
             t_err.append(dt)
             r_err.append(dr)
@@ -131,14 +132,14 @@ def phase_seeded(seq_dir: Path, db_dir: Path, limit: int) -> dict:
             t, c = time.perf_counter(), time.process_time()
             scan = prepare_scan(points, cfg)
             if name == "engine":
-                out = refine(prepared, scan, T0, 0.2, cfg, verification=gate, min_fitness=reloc.min_fitness)
+                out = refine(prepared, scan, T0, 0.2, cfg, verification=gate)
                 pose, ok = out.pose, out.verification.accepted
             else:
                 pose = refine_paper(db.map_points, points, T0, db.poses[j][:3, 3], PaperRefineConfig())
-                ok = verify(prepared, scan, pose, gate, reloc.min_fitness).accepted
+                ok = verify(prepared, scan, pose, gate).accepted
             wall, cpu = 1000 * (time.perf_counter() - t), 1000 * (time.process_time() - c)
             dt, dr = relative_pose_error(pose, truth)
-            rows[name].append((wall, cpu, ok and dt < SUCCESS_M and dr < SUCCESS_DEG, dt))
+            rows[name].append((wall, cpu, ok and bool(is_success(dt, dr)), dt))
     out = {"queries": n}
     for name, r in rows.items():
         a = np.asarray(r, dtype=float)

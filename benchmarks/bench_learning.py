@@ -130,7 +130,8 @@ def evaluate_variant(model: DescriptorModel, seqs, rolled: bool, seed: int = 123
 def refine_success(model_dir: Path, data_dirs, max_queries: int = 40) -> dict:
     """Success rate after refinement through the engine (threedeg.relocalize), on a subset of queries."""
     from threedeg.database import PlaceDatabase
-    from threedeg.geometry import rotation_error_deg, translation_error
+    from threedeg.evaluate.metrics import is_success
+    from threedeg.geometry import pose_error
     from threedeg.io.sequence import Sequence
     from threedeg.relocalize import Relocalizer
 
@@ -146,7 +147,7 @@ def refine_success(model_dir: Path, data_dirs, max_queries: int = 40) -> dict:
             total += 1
             times.append(res.timing_ms["total"])
             truth = seq.scan_poses.poses[i]
-            if res.success and translation_error(res.pose, truth) < 0.5 and rotation_error_deg(res.pose, truth) < 5:
+            if res.success and is_success(*pose_error(res.pose, truth)):
                 ok += 1
     return {"success_rate": ok / max(total, 1), "queries": total, "locate_ms_median": float(np.median(times))}
 

@@ -28,7 +28,8 @@ def main() -> int:
     work = a.work or Path(tempfile.mkdtemp(prefix="threedeg-own-data-"))
     work.mkdir(parents=True, exist_ok=True)
 
-    from threedeg.geometry import rotation_error_deg, translation_error
+    from threedeg.evaluate.metrics import CLASSES, is_success
+    from threedeg.geometry import pose_error, translation_error
     from threedeg.io.bag_writer import sequence_to_bag
     from threedeg.io.bags import BagSource
     from threedeg.io.importer import cmd_import
@@ -59,12 +60,12 @@ def main() -> int:
     derived, sim_labels = np.array(seq.labels), np.array(truth.labels)
     pose_err = max(translation_error(a_, b_) for a_, b_ in zip(seq.scan_poses.poses, truth.scan_poses.poses))
 
-    from threedeg.database import PlaceDatabase
+    from threedeg.pipeline import build_database
     from threedeg.relocalize import Relocalizer
     from threedeg.trigger import EventTrigger, TriggerConfig, run_stream
 
     t0 = time.perf_counter()
-    db = PlaceDatabase.build(seq.map.xyz, seq.map_trajectory, lidar=seq.lidar)
+    db = build_database(seq.map.xyz, seq.map_trajectory, lidar=seq.lidar)
     build_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     records = list(run_stream(BagSource(bag, "/points"), Relocalizer(db), EventTrigger(TriggerConfig(mode="always"))))
@@ -73,15 +74,15 @@ def main() -> int:
     for r in records:
         if r.get("success"):
             T, G = np.array(r["pose"]), truth.scan_poses.poses[r["scan"]]
-            correct += translation_error(T, G) < 0.5 and rotation_error_deg(T, G) < 5.0
+            correct += bool(is_success(*pose_error(T, G)))
     out = {
         "world": a.world, "format": a.format, "scans": len(records), "points": int(n_points),
         "decode_points_per_s": n_points / decode_s, "import_s": import_s,
         "lidar_detected": seq.lidar.name, "lidar_beams": seq.lidar.beams,
         "imported_pose_max_error_m": pose_err,
         "label_agreement": float(np.mean(derived == sim_labels)),
-        "labels_sim": {k: int(np.sum(sim_labels == k)) for k in ("straight", "junction", "turn")},
-        "labels_derived": {k: int(np.sum(derived == k)) for k in ("straight", "junction", "turn")},
+        "labels_sim": {k: int(np.sum(sim_labels == k)) for k in CLASSES},
+        "labels_derived": {k: int(np.sum(derived == k)) for k in CLASSES},
         "build_db_s": build_s, "run_s_per_scan": run_s / max(len(records), 1),
         "run_correct": int(correct), "run_correct_rate": correct / max(len(records), 1),
     }

@@ -315,7 +315,9 @@ def db_case(pristine: Path, model_seed: Path, case: Path, rng: random.Random, gr
             path = case / f"{name}.npy"
             try:
                 arr = np.load(path, allow_pickle=False)
-            except Exception:
+            except Exception:  # an earlier mutation left no readable array here
+                arr = np.zeros(3)
+            if not isinstance(arr, np.ndarray):
                 arr = np.zeros(3)
             try:
                 new, what = mutate_array(arr, rng, name)
@@ -498,6 +500,7 @@ class Outcomes:
         self.crashes: dict[str, dict] = {}
         self.errors: dict[str, int] = {}
         self.slowest = (0.0, None)
+        self.generator_errors: list[str] = []
 
     def crash(self, key: str, exc: BaseException, seed: int, ops: list[str]):
         self.other += 1
@@ -510,7 +513,7 @@ class Outcomes:
         return {"cases": self.cases, "loaded": self.loaded, "InputError": self.input_error, "other": self.other,
                 "seconds": round(seconds, 1), "cases_per_s": round(self.cases / max(seconds, 1e-9), 1),
                 "slowest_case_s": round(self.slowest[0], 3), "slowest_case_seed": self.slowest[1],
-                "crashes": list(self.crashes.values())}
+                "crashes": list(self.crashes.values()), "generator_errors": self.generator_errors[:20]}
 
 
 def run_case(loader: str, seed: int, seeds: tuple, work: Path, graphs: dict, out: Outcomes) -> tuple[str, list]:
@@ -525,8 +528,13 @@ def run_case(loader: str, seed: int, seeds: tuple, work: Path, graphs: dict, out
     t0 = time.perf_counter()
     outcome, stage = "other", "load"
     try:
-        ops = db_case(db_seed, model_seed, case, rng, graphs) if loader == "database" else \
-            model_case(model_seed, case, rng, graphs)
+        try:
+            ops = db_case(db_seed, model_seed, case, rng, graphs) if loader == "database" else \
+                model_case(model_seed, case, rng, graphs)
+        except Exception as exc:  # a bug of this script, not of the loader: counted apart, the run goes on
+            out.generator_errors.append(f"seed {seed}: {type(exc).__name__}: {exc}"[:200])
+            out.cases -= 1
+            return "generator error", ops
         try:
             if loader == "database":
                 db = PlaceDatabase.load(case)

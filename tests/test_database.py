@@ -9,6 +9,7 @@ import pytest
 
 from threedeg.database import FORMAT_VERSION, PlaceDatabase, select_places
 from threedeg.errors import InputError
+from threedeg.pipeline import build_database
 
 
 @pytest.fixture(scope="module")
@@ -18,7 +19,7 @@ def built(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("db")
     seq = Sequence.open(simulate_sequence("t-junction", root / "seq", seed=3, queries=2), need_map=True)
-    db = PlaceDatabase.build(seq.map.xyz, seq.map_trajectory, None, lidar=seq.lidar)
+    db = build_database(seq.map.xyz, seq.map_trajectory, None, lidar=seq.lidar)
     db.save(root / "db")
     return root, seq, db
 

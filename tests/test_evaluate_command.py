@@ -26,14 +26,14 @@ def _shipped_model_or_skip():
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
     _shipped_model_or_skip()
-    from threedeg.database import PlaceDatabase
     from threedeg.io.sequence import Sequence
+    from threedeg.pipeline import build_database
     from threedeg.sim import simulate_sequence
 
     root = tmp_path_factory.mktemp("eval")
     folder = simulate_sequence("t-junction", root / "seq", seed=1, queries=4)
     seq = Sequence.open(folder, need_map=True)
-    db = PlaceDatabase.build(seq.map.xyz, seq.map_trajectory)
+    db = build_database(seq.map.xyz, seq.map_trajectory)
     db.save(root / "db")
     return root, folder, root / "db"
 

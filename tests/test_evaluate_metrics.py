@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 from threedeg.evaluate import metrics as M
 from threedeg.evaluate.runner import QueryRecord
 from threedeg.evaluate.summary import summarize
-from threedeg.geometry import make_pose, yaw_pose
+from threedeg.geometry import make_pose, pose_error, rotation_error_deg, translation_error, yaw_pose
 
 # Five places on a line, 10 m apart.
 PLACES = np.stack([yaw_pose(0.0, (10.0 * i, 0.0, 0.0)) for i in range(5)])
@@ -60,12 +60,14 @@ def test_rotation_geodesic_and_translation_error():
     T_true = make_pose(Rotation.from_euler("xyz", [10, -20, 30], degrees=True), (1, 2, 3))
     delta = Rotation.from_rotvec(np.radians(7.0) * np.array([1.0, 2.0, 2.0]) / 3.0)  # 7° about a tilted axis
     T_est = make_pose(Rotation.from_matrix(T_true[:3, :3]) * delta, (1.3, 2.4, 3.0))
-    assert M.rotation_errors_deg(T_est, T_true) == pytest.approx(7.0, abs=1e-9)
-    assert M.translation_errors(T_est, T_true) == pytest.approx(0.5)
+    assert rotation_error_deg(T_est, T_true) == pytest.approx(7.0, abs=1e-9)
+    assert translation_error(T_est, T_true) == pytest.approx(0.5)
+    assert pose_error(T_est, T_true) == (translation_error(T_est, T_true), rotation_error_deg(T_est, T_true))
     # geodesic, so 190° about z is 170°
-    assert M.rotation_errors_deg(yaw_pose(np.radians(190.0)), np.eye(4)) == pytest.approx(170.0)
-    stack = M.rotation_errors_deg(np.stack([T_est, T_true]), np.stack([T_true, T_true]))
+    assert rotation_error_deg(yaw_pose(np.radians(190.0)), np.eye(4)) == pytest.approx(170.0)
+    stack = rotation_error_deg(np.stack([T_est, T_true]), np.stack([T_true, T_true]))
     assert stack.shape == (2,) and stack[1] == pytest.approx(0.0, abs=1e-6)
+    assert translation_error(np.stack([T_est, T_true]), np.stack([T_true, T_true])).tolist() == pytest.approx([0.5, 0])
 
 
 def test_success_false_accept_confusion_latency():

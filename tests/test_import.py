@@ -193,7 +193,7 @@ def test_topology_labels_crossing_and_turn():
 def test_run_streams_a_bag_and_refuses_another_lidar(tmp_path, drive):
     """`threedeg run --db DB BAG --lidar-topic T`: one JSON line per PointCloud2 message, with its stamp;
     a database built for another LiDAR is refused from the bag's detected sensor (exit 2, one line)."""
-    from threedeg.database import PlaceDatabase
+    from threedeg.pipeline import build_database
 
     _, times, *_ = drive
     bag = _write(tmp_path / "in", drive, "mcap")
@@ -201,7 +201,7 @@ def test_run_streams_a_bag_and_refuses_another_lidar(tmp_path, drive):
     assert code == 0, stderr
     seq = Sequence.open(tmp_path / "seq")
     for name, lidar in (("db", seq.lidar), ("db64", PRESETS["hdl64e"])):
-        PlaceDatabase.build(seq.map.xyz, seq.map_trajectory, lidar=lidar).save(tmp_path / name)
+        build_database(seq.map.xyz, seq.map_trajectory, lidar=lidar).save(tmp_path / name)
     runner = CliRunner()
     out = tmp_path / "run.jsonl"
     res = runner.invoke(app, ["run", str(bag), "--db", str(tmp_path / "db"), "--lidar-topic", "/points",

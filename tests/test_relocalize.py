@@ -79,13 +79,13 @@ def test_verification_rejects_a_wrong_place(hand_world):
 
 @pytest.fixture(scope="module")
 def sim_world(tmp_path_factory):
-    from threedeg.database import PlaceDatabase
     from threedeg.io.sequence import Sequence
+    from threedeg.pipeline import build_database
     from threedeg.sim import Raycaster, ScanCaster, load_world, simulate_sequence
 
     root = tmp_path_factory.mktemp("engine")
     seq = Sequence.open(simulate_sequence("tiny-tunnel", root / "seq", seed=11, queries=4), need_map=True)
-    db = PlaceDatabase.build(seq.map.xyz, seq.map_trajectory, None, lidar=seq.lidar)
+    db = build_database(seq.map.xyz, seq.map_trajectory, None, lidar=seq.lidar)
     db.save(root / "db")
     caster = ScanCaster(Raycaster(load_world("tiny-tunnel", seed=11).mesh), seq.lidar)
     return root, seq, db, caster
@@ -113,8 +113,8 @@ def test_turned_and_moved_scan_is_located(sim_world):
 def test_neighbour_consensus_yaw_locates_and_seeds_within_a_few_degrees(sim_world):
     """With the consensus yaw on (search.yaw_consensus_sigma_m), the candidates' yaw before refinement
     at the true place is within 5° of the truth and the scan is located as without it."""
-    from threedeg.geometry import invert, wrap_angle, yaw_of
     from threedeg.config import Settings
+    from threedeg.geometry import invert, wrap_angle, yaw_of
     from threedeg.relocalize import Relocalizer
 
     _, _, db, caster = sim_world
@@ -158,12 +158,13 @@ def test_scan_from_outside_the_map_is_not_localized(sim_world, tmp_path, capsys)
     assert code == 1 and out["success"] is False and out["pose"] is None
     assert len(out["candidates"]) == 10
     # A scan nothing explains costs a bounded number of registrations, however many seeds the pool holds.
-    from threedeg.database import PlaceDatabase
     from threedeg.config import SearchConfig
+    from threedeg.database import PlaceDatabase
     from threedeg.relocalize import Relocalizer
 
     res = Relocalizer(PlaceDatabase.load(root / "db")).locate(scan.xyz, top_k=10)
-    assert not res.success and 0 < res.attempts <= SearchConfig().max_attempts
+    cfg = SearchConfig()
+    assert not res.success and 0 < res.attempts <= cfg.max_attempts + cfg.reach_attempts
 
 
 def test_locate_json_matches_the_contract(sim_world, tmp_path, capsys):

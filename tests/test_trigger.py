@@ -60,13 +60,13 @@ def test_bad_settings(kwargs):
 
 @pytest.fixture(scope="module")
 def stream(tmp_path_factory):
-    from threedeg.database import PlaceDatabase
     from threedeg.io.sequence import Sequence
+    from threedeg.pipeline import build_database
     from threedeg.sim import simulate_sequence
 
     root = tmp_path_factory.mktemp("run")
     seq = Sequence.open(simulate_sequence("t-junction", root / "seq", seed=4, queries=6), need_map=True)
-    PlaceDatabase.build(seq.map.xyz, seq.map_trajectory, None, lidar=seq.lidar).save(root / "db")
+    build_database(seq.map.xyz, seq.map_trajectory, None, lidar=seq.lidar).save(root / "db")
     return root, seq
 
 

@@ -145,6 +145,15 @@ def main_callback(version: bool = typer.Option(False, "--version", callback=_ver
     pass
 
 
+CONFIG_OPTION = typer.Option(None, "--config", help="Settings file (YAML, the layout `threedeg config` prints).")
+
+
+@app.command()
+def config():
+    """Print the full default settings as YAML (edit a copy and pass it with --config)."""
+    _call("threedeg.config", "cmd_config")
+
+
 @app.command()
 def simulate(
     world: str = typer.Argument(
@@ -213,11 +222,13 @@ def build_db(
     out: Path = typer.Option(..., "--out", help="Database folder to write."),
     model: Path | None = typer.Option(None, help="Model folder (default: the shipped model)."),
     lidar: str | None = typer.Option(None, help="Sensor of the scans to locate (preset or file)."),
-    spacing: float = typer.Option(0.0, help="Keep trajectory poses at least this far apart (0: all)."),
+    spacing: float | None = typer.Option(None, help="Keep trajectory poses at least this far apart "
+                                         "(default: the settings' build.spacing_m, 0: all)."),
+    config: Path | None = CONFIG_OPTION,
 ):
     """Partition the map at the trajectory poses and build the place database."""
-    _call("threedeg.database", "cmd_build_db", map=map, trajectory=trajectory, out=out, model=model,
-          lidar=lidar, spacing=spacing)
+    _call("threedeg.pipeline", "cmd_build_db", map=map, trajectory=trajectory, out=out, model=model,
+          lidar=lidar, spacing=spacing, config=config)
 
 
 @app.command()
@@ -225,10 +236,11 @@ def locate(
     scan: Path = typer.Argument(..., help="Scan in the sensor frame (PCD/PLY/BIN/NPY)."),
     db: Path = typer.Option(..., "--db", help="Database folder."),
     top_k: int = typer.Option(10, "--top-k", help="Candidates to retrieve and verify."),
-    json_out: bool = typer.Option(False, "--json", help="Print one JSON object (DESIGN.md §3)."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object (docs/design.md, 'locate --json')."),
+    config: Path | None = CONFIG_OPTION,
 ):
     """Locate one scan in the map without an initial guess. Exit 0 localized, 1 not localized."""
-    _call("threedeg.relocalize", "cmd_locate", scan=scan, db=db, top_k=top_k, json_out=json_out)
+    _call("threedeg.relocalize", "cmd_locate", scan=scan, db=db, top_k=top_k, json_out=json_out, config=config)
 
 
 @app.command()
@@ -239,10 +251,11 @@ def run(
     out: Path | None = typer.Option(None, "--out", help="JSON Lines output (default: stdout)."),
     top_k: int = typer.Option(10, "--top-k"),
     lidar_topic: str | None = typer.Option(None, "--lidar-topic", help="PointCloud2 topic (bags)."),
+    config: Path | None = CONFIG_OPTION,
 ):
     """Run over a stream of scans; re-localize when the trigger fires."""
     _call("threedeg.trigger", "cmd_run", source=source, db=db, trigger=trigger, out=out, top_k=top_k,
-          lidar_topic=lidar_topic)
+          lidar_topic=lidar_topic, config=config)
 
 
 @app.command()
@@ -252,10 +265,11 @@ def evaluate(
     json_out: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
     report: Path | None = typer.Option(None, help="Write a Markdown report with plots here."),
     top_k: int = typer.Option(25, "--top-k"),
+    config: Path | None = CONFIG_OPTION,
 ):
     """Recall@k, yaw and pose errors, success rate, classifier recall and latency on a sequence."""
     _call("threedeg.evaluate.command", "cmd_evaluate", dirs=dirs, db=db, json_out=json_out, report=report,
-          top_k=top_k)
+          top_k=top_k, config=config)
 
 
 @app.command("import")

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from threedeg.errors import InputError
 from threedeg.partition import PartitionConfig
-from threedeg.refine import RefineConfig, RegistrationStage, VerificationConfig
+from threedeg.refine import RefineConfig, VerificationConfig
 
 
 @dataclass(frozen=True)
@@ -42,6 +42,11 @@ class SearchConfig:
     settle_attempts: int = 3  # …otherwise, with a verified pose in hand, stop once this many registrations ran
     max_shift_m: float = 15.0  # a pose this far from its place slid along a corridor: rejected
     stop_when_degenerate: bool = True  # a fitting but degenerate pose ends the search
+    # Off the trajectory: when no place seed verifies, the best places' seeds are moved on a grid this wide.
+    reach_m: float = 5.0  # 0: off
+    reach_step_m: float = 1.5  # grid step: within the coarse registration's basin
+    reach_places: int = 10  # the best-ranked places whose seeds are moved
+    reach_attempts: int = 8  # registrations of moved seeds at most
     max_height_offset_m: float = 5.0  # largest seed height correction (scan vs place floor height)
     height_deadband_m: float = 0.3  # floor heights closer than this count as equal
     yaw_consensus_sigma_m: float = 0.0  # 3deg-eq: sum the trajectory neighbours' correlations (0: off)
@@ -71,6 +76,32 @@ class RivalConfig:
 
 
 @dataclass(frozen=True)
+class CalibrationConfig:
+    """How ``build-db`` measures this map's fitness of right and wrong poses (threedeg.calibrate)."""
+
+    places: int = 40  # sample places, evenly along the trajectory
+    view_offset_m: float = 2.0  # a view's sensor is moved up to this far from its place
+    noise_m: float = 0.015  # Gaussian noise on the view's points (a LiDAR's range noise)
+    dropout: float = 0.2  # share of the view's points dropped
+    clutter: float = 0.03  # returns added short of the walls (people, dust), as a share of the points
+    seed_error_m: float = 0.5  # a right seed's distance from the view's true pose
+    seed_error_deg: float = 5.0
+    right_m: float = 0.3  # a registration this near the truth is a right pose
+    right_deg: float = 2.0
+    wrong_min_m: float = 5.0  # a wrong seed lies this far from the truth at least
+    wrong_per_place: int = 3  # the engine's best-ranked far seeds registered per view
+    wrong_quantile: float = 0.99  # the gate sits above this quantile of the wrong poses' fitness…
+    margin: float = 0.03  # …by this much,
+    right_quantile: float = 0.05  # and no lower than this quantile of the right poses' fitness…
+    right_margin: float = 0.05  # …less this
+    rmse_quantile: float = 0.95  # the residual bound: this quantile of the right poses' residuals…
+    rmse_factor: float = 1.25  # …times this (never below verification.fallback_max_rmse_m)
+    min_gate: float = 0.6  # never trust a pose with fewer inliers than this, whatever the map
+    max_gate: float = 0.95  # a map whose wrong poses fit better than this is left to the rival search
+    min_samples: int = 5  # right poses needed for a calibration
+
+
+@dataclass(frozen=True)
 class BuildConfig:
     """How ``build-db`` turns a map and its trajectory into places."""
 
@@ -87,6 +118,7 @@ class Settings:
     registration: RefineConfig = field(default_factory=RefineConfig)
     partition: PartitionConfig = field(default_factory=PartitionConfig)
     build: BuildConfig = field(default_factory=BuildConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
 
     def replace(self, **groups) -> Settings:
         """A copy with fields of groups changed: ``s.replace(search={"max_attempts": 4})``."""
@@ -214,8 +246,6 @@ def load_settings(path: str | Path | None) -> Settings:
     return Settings.from_dict(data, source=str(path))
 
 
-__all__ = ["BuildConfig", "RegistrationStage", "RivalConfig", "SearchConfig", "Settings", "dump_yaml",
-           "load_settings"]
 
 
 def cmd_config() -> int:

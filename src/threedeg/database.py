@@ -34,15 +34,16 @@ from scipy.spatial import cKDTree
 
 from threedeg import __version__
 from threedeg.errors import InputError
-from threedeg.io.outputs import check_output_dir, staged_dir
+from threedeg.geometry import thin_by_distance as select_places  # build-db --spacing: consecutive places
+from threedeg.io.outputs import staged_dir
 from threedeg.io.trajectory import Trajectory
 from threedeg.lidar import MAX_COLUMNS, MAX_RANGE_M, LidarModel, resolve_lidar
 from threedeg.model.runtime import integer_in, number_in, sha256_file
 from threedeg.partition import MapPartitioner, PartitionConfig
-from threedeg.refine import PreparedMap, RefineConfig
+from threedeg.refine import FitnessCalibration, PreparedMap, RefineConfig
 
 FORMAT = "threedeg-place-database"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the verification calibrated for the map (threedeg.calibrate)
 # One place's range image is 16 × 360 pixels and more; fewer map points than this cannot fill one with walls.
 MIN_MAP_POINTS = 1000
 MAX_DATABASE_BYTES = 16e9  # descriptors and poses of every place; beyond, the build would not fit in memory
@@ -60,6 +61,12 @@ class DatabaseConfig:
     # The model's image must cover at least this share of the scan LiDAR's vertical FOV, else refuse.
     min_fov_overlap: float = 0.5
 
+    @classmethod
+    def from_settings(cls, settings) -> DatabaseConfig:
+        """The build's part of a ``threedeg.config.Settings``."""
+        b = settings.build
+        return cls(partition=settings.partition, refine=settings.registration, batch_size=b.batch_size,
+                   spacing_m=b.spacing_m, min_fov_overlap=b.min_fov_overlap)
 
 
 
@@ -110,17 +117,6 @@ def model_identity(folder: Path) -> str:
     if not cfg.is_file():
         raise InputError(f"{folder}: not a model folder (no config.json)")
     return sha256_file(cfg)
-
-
-def select_places(positions: np.ndarray, spacing_m: float) -> np.ndarray:
-    """Indices of trajectory poses kept so that consecutive kept poses lie ≥ spacing_m apart."""
-    if spacing_m <= 0 or len(positions) == 0:
-        return np.arange(len(positions))
-    keep = [0]
-    for i in range(1, len(positions)):
-        if np.linalg.norm(positions[i] - positions[keep[-1]]) >= spacing_m:
-            keep.append(i)
-    return np.asarray(keep, dtype=np.int64)
 
 
 def check_fov(lidar: LidarModel, model, min_overlap: float) -> None:
@@ -189,8 +185,10 @@ class PlaceIndex:
 
 class PlaceDatabase:
     def __init__(self, poses, place_ids, q, w, classes, map_points, lidar: LidarModel, model, model_dir: Path,
-                 meta: dict | None = None, config: DatabaseConfig = DatabaseConfig(), floor_heights=None):
+                 meta: dict | None = None, config: DatabaseConfig = DatabaseConfig(), floor_heights=None,
+                 calibration: FitnessCalibration | None = None):
         self.floor_heights = floor_heights
+        self.calibration = calibration  # None until build-db calibrates it (threedeg.calibrate)
         self.poses = poses
         self.place_ids = place_ids
         self.q = q
@@ -309,11 +307,14 @@ class PlaceDatabase:
                        "spacing_m": self.config.spacing_m},
             "places": len(self),
             "meta": self.meta,
+            "calibration": None if self.calibration is None else self.calibration.to_dict(),
             "files": files,
         }
 
     def save(self, path: str | Path) -> Path:
         """Write the database folder atomically (a temp folder renamed into place)."""
+        if self.calibration is None:
+            raise ValueError("calibrate the database before saving it (threedeg.pipeline.build_database)")
         path = Path(path)
         with staged_dir(path) as tmp:
             files = {}
@@ -345,6 +346,9 @@ class PlaceDatabase:
         if not isinstance(header, dict) or header.get("format") != FORMAT:
             raise InputError(f"{header_path}: not a threedeg place database")
         version = header.get("format_version")
+        if type(version) is int and version == 1:
+            raise InputError(f"{path}: built by an older threedeg, without a verification calibrated for its map: "
+                             "rebuild it with 'threedeg build-db'")
         if type(version) is not int or version != FORMAT_VERSION:
             raise InputError(f"{path}: database format version {version}, this threedeg reads version "
                              f"{FORMAT_VERSION}: rebuild it with 'threedeg build-db'")
@@ -364,6 +368,7 @@ class PlaceDatabase:
         meta = header.get("meta", {})
         if not isinstance(meta, dict):
             raise InputError(f"{header_path}: 'meta' must be a mapping")
+        calibration = _calibration_from_header(header.get("calibration"), header_path)
         arrays = _read_arrays(path, files)
         model, model_dir = _database_model(path, header.get("model"), model)
         # Checksums only say the files are the ones database.json lists, not that they agree with it or with
@@ -371,7 +376,65 @@ class PlaceDatabase:
         _check_arrays(arrays, header.get("places"), model, path)
         check_fov(db_lidar, model, config.min_fov_overlap)
         return cls(arrays["poses"], arrays["place_ids"], arrays["q"], arrays["w"], arrays["classes"],
-                   arrays["map_points"], db_lidar, model, model_dir, meta, config, arrays["floor_heights"])
+                   arrays["map_points"], db_lidar, model, model_dir, meta, config, arrays["floor_heights"],
+                   calibration)
+
+
+def _read_arrays(path: Path, files: dict) -> dict:
+    """Every array database.json lists, its checksum checked, read without running code (None: not listed)."""
+    arrays = {}
+    for name in _ARRAYS:
+        fname = f"{name}.npy"
+        if fname not in files:
+            arrays[name] = None
+            continue
+        fpath = path / fname
+        if not fpath.is_file():
+            raise InputError(f"{fpath}: missing")
+        if sha256_file(fpath) != files[fname]:
+            raise InputError(f"{fpath}: checksum does not match database.json (file changed or damaged)")
+        try:
+            arrays[name] = np.load(fpath, allow_pickle=False)
+        except (ValueError, OSError, EOFError) as exc:
+            raise InputError(f"{fpath}: not a plain .npy array ({exc or 'empty file'})") from None
+        if not isinstance(arrays[name], np.ndarray):  # np.load opens an .npz archive as well
+            raise InputError(f"{fpath}: not a plain .npy array (an .npz archive)")
+    for name in ("poses", "place_ids", "q", "w", "map_points"):
+        if arrays[name] is None:
+            raise InputError(f"{path}: {name}.npy is missing from database.json")
+    return arrays
+
+
+def _database_model(path: Path, mhead, model):
+    """(model, its folder): the database's own model folder loaded, or ``model`` given by the caller, either
+    checked to be the one the descriptors were made with (sha256 of its config.json)."""
+    header_path = path / "database.json"
+    if not isinstance(mhead, dict):
+        raise InputError(f"{header_path}: 'model' must be a mapping")
+    folder_name = mhead.get("folder", "model")
+    if not isinstance(folder_name, str) or folder_name in ("", ".", "..") or "/" in folder_name \
+            or "\\" in folder_name:
+        raise InputError(f"{header_path}: model.folder must name a folder inside the database, not {folder_name!r}")
+    model_dir = path / folder_name
+    if model is None:
+        if not model_dir.is_dir():
+            raise InputError(f"{model_dir}: the database's model folder is missing")
+        if model_identity(model_dir) != mhead.get("config_sha256"):
+            raise InputError(f"{model_dir}: the model is not the one the database was built with")
+        return load_model(model_dir), model_dir
+    if model_identity(model_folder(model)) != mhead.get("config_sha256"):
+        raise InputError(f"{path}: built with another model than {model_folder(model)}")
+    return model, model_folder(model)
+
+
+def _calibration_from_header(value, header_path: Path) -> FitnessCalibration:
+    if value is None:
+        raise InputError(f"{header_path}: no calibrated verification (an unfinished build?): "
+                         "rebuild it with 'threedeg build-db'")
+    try:
+        return FitnessCalibration.from_dict(value)
+    except (TypeError, ValueError, KeyError) as exc:
+        raise InputError(f"{header_path}: unexpected calibration ({exc})") from None
 
 
 # Place ids are lines of the map trajectory; evaluate makes a pose table indexed by them, so they are bounded.
@@ -447,53 +510,6 @@ def _check_arrays(arrays: dict, places, model, path: Path) -> None:
         raise bad("map_points", f"points farther than {MAX_COORD_M:g} m from the map origin")
 
 
-def _read_arrays(path: Path, files: dict) -> dict:
-    """Every array database.json lists, its checksum checked, read without running code (None: not listed)."""
-    arrays = {}
-    for name in _ARRAYS:
-        fname = f"{name}.npy"
-        if fname not in files:
-            arrays[name] = None
-            continue
-        fpath = path / fname
-        if not fpath.is_file():
-            raise InputError(f"{fpath}: missing")
-        if sha256_file(fpath) != files[fname]:
-            raise InputError(f"{fpath}: checksum does not match database.json (file changed or damaged)")
-        try:
-            arrays[name] = np.load(fpath, allow_pickle=False)
-        except (ValueError, OSError, EOFError) as exc:
-            raise InputError(f"{fpath}: not a plain .npy array ({exc or 'empty file'})") from None
-        if not isinstance(arrays[name], np.ndarray):  # np.load opens an .npz archive as well
-            raise InputError(f"{fpath}: not a plain .npy array (an .npz archive)")
-    for name in ("poses", "place_ids", "q", "w", "map_points"):
-        if arrays[name] is None:
-            raise InputError(f"{path}: {name}.npy is missing from database.json")
-    return arrays
-
-
-def _database_model(path: Path, mhead, model):
-    """(model, its folder): the database's own model folder loaded, or ``model`` given by the caller, either
-    checked to be the one the descriptors were made with (sha256 of its config.json)."""
-    header_path = path / "database.json"
-    if not isinstance(mhead, dict):
-        raise InputError(f"{header_path}: 'model' must be a mapping")
-    folder_name = mhead.get("folder", "model")
-    if not isinstance(folder_name, str) or folder_name in ("", ".", "..") or "/" in folder_name \
-            or "\\" in folder_name:
-        raise InputError(f"{header_path}: model.folder must name a folder inside the database, not {folder_name!r}")
-    model_dir = path / folder_name
-    if model is None:
-        if not model_dir.is_dir():
-            raise InputError(f"{model_dir}: the database's model folder is missing")
-        if model_identity(model_dir) != mhead.get("config_sha256"):
-            raise InputError(f"{model_dir}: the model is not the one the database was built with")
-        return load_model(model_dir), model_dir
-    if model_identity(model_folder(model)) != mhead.get("config_sha256"):
-        raise InputError(f"{path}: built with another model than {model_folder(model)}")
-    return model, model_folder(model)
-
-
 def _config_from_header(cfg, header_path: Path) -> DatabaseConfig:
     """The DatabaseConfig stored in database.json; InputError for anything but the expected values."""
     cfg = {} if cfg is None else cfg
@@ -545,42 +561,3 @@ def _refine_from_dict(d: dict) -> RefineConfig:
     # the stored map was thinned with this voxel; the registration's prepared map relies on it being real
     voxel = number_in(voxel, 1e-3, 10.0, "config.refine.map_voxel_m")
     return replace(cfg, map_voxel_m=voxel)
-
-
-def cmd_build_db(map: Path, trajectory: Path, out: Path, model: Path | None = None, lidar: str | None = None,
-                 spacing: float = 0.0) -> int:
-    """``threedeg build-db``: read the map and trajectory, build, save atomically, print a summary."""
-    import sys
-
-    from threedeg.io import read_points, read_trajectory
-    from threedeg.model.runtime import DEFAULT_MODEL_DIR
-
-    # Before any work: --out is new, empty or an earlier database, and holds none of the inputs.
-    out = check_output_dir(out, "database", inputs=(map, trajectory, model or DEFAULT_MODEL_DIR, lidar))
-    if spacing < 0:
-        raise InputError(f"--spacing must be ≥ 0, not {spacing}")
-    cloud = read_points(map)
-    traj = read_trajectory(trajectory)
-    mdl = load_model(model)
-    config = DatabaseConfig(spacing_m=spacing)
-    t0 = time.perf_counter()
-    progress = None
-    if sys.stderr.isatty():
-        from rich.progress import Progress
-
-        bar = Progress(transient=True)
-        task = bar.add_task("describing places", total=len(traj))
-        bar.start()
-
-        def progress(done, total):
-            bar.update(task, completed=done, total=total)
-    try:
-        db = PlaceDatabase.build(cloud.xyz, traj, mdl, lidar, config, progress=progress)
-    finally:
-        if progress is not None:
-            bar.stop()
-    db.save(out)
-    dt = time.perf_counter() - t0
-    print(f"{out}: {len(db)} places, {len(db.map_points)} map points for registration, "
-          f"LiDAR {db.lidar.name}, model {getattr(mdl, 'variant', '?')}, {dt:.1f} s ({len(db) / dt:.0f} places/s)")
-    return 0

@@ -17,14 +17,13 @@ import numpy as np
 DEMO_WORLD = "tiny-tunnel"
 # A seed the shipped model was not trained on (see the model card's list of training worlds).
 DEMO_SEED = 2026
-SUCCESS_M, SUCCESS_DEG = 0.5, 5.0  # DESIGN.md §3: success = error under 0.5 m and 5°
 
 
 @dataclass
 class QueryOutcome:
     scan: int
     success: bool  # the engine said "localized"
-    correct: bool  # ... and the pose is within SUCCESS_M / SUCCESS_DEG of the truth
+    correct: bool  # ... and the pose is within 0.5 m and 5° of the truth (evaluate.metrics.is_success)
     translation_error_m: float | None
     rotation_error_deg: float | None
     latency_ms: float
@@ -49,9 +48,11 @@ def run_demo(out: Path, world: str = DEMO_WORLD, seed: int = DEMO_SEED, model=No
 
 
 def _demo_into(out: Path, world: str, seed: int, model, queries: int | None, console) -> dict:
-    from threedeg.database import PlaceDatabase, load_model
+    from threedeg.database import load_model
+    from threedeg.evaluate.metrics import is_success
+    from threedeg.geometry import pose_error
     from threedeg.io.sequence import Sequence
-    from threedeg.refine import relative_pose_error
+    from threedeg.pipeline import build_database
     from threedeg.relocalize import Relocalizer
     from threedeg.sim import simulate_sequence
 
@@ -66,7 +67,7 @@ def _demo_into(out: Path, world: str, seed: int, model, queries: int | None, con
     t = time.perf_counter()
     with console.status(f"building the place database ({len(seq.map_trajectory)} places) …"):
         mdl = load_model(None) if model is None else model
-        db = PlaceDatabase.build(seq.map.xyz, seq.map_trajectory, mdl, lidar=seq.lidar)
+        db = build_database(seq.map.xyz, seq.map_trajectory, mdl, lidar=seq.lidar)
         db.save(out / "database")
     timings["build_s"] = time.perf_counter() - t
 
@@ -79,8 +80,8 @@ def _demo_into(out: Path, world: str, seed: int, model, queries: int | None, con
             res = reloc.locate(seq.scan(i).xyz, top_k=10)
             truth = seq.scan_poses.poses[i]
             if res.success:
-                dt, dr = relative_pose_error(res.pose, truth)
-                correct = dt < SUCCESS_M and dr < SUCCESS_DEG
+                dt, dr = pose_error(res.pose, truth)
+                correct = bool(is_success(dt, dr))
                 estimates.append(res.pose)
             else:
                 dt = dr = None
@@ -132,11 +133,14 @@ def print_table(console, outcomes: list[QueryOutcome], summary: dict, max_rows: 
     if len(outcomes) > max_rows:
         table.add_row("…", f"{len(outcomes) - max_rows} more", "", "", "", "")
     console.print(table)
+    from threedeg.evaluate import metrics as M
+
     s = summary
     te = s["translation_error_median_m"]
     re = s["rotation_error_median_deg"]
     console.print(
-        f"[bold]{s['correct']}/{s['queries']} located correctly[/] (< {SUCCESS_M} m and < {SUCCESS_DEG}°), "
+        f"[bold]{s['correct']}/{s['queries']} located correctly[/] (< {M.SUCCESS_TRANSLATION_M} m and "
+        f"< {M.SUCCESS_ROTATION_DEG}°), "
         f"{s['wrong']} wrong, {s['queries'] - s['localized']} not localized; median error "
         f"{'–' if te is None else f'{te:.3f} m'} / {'–' if re is None else f'{re:.2f}°'}; latency median "
         f"{s['latency_median_ms']:.0f} ms, p95 {s['latency_p95_ms']:.0f} ms; simulate {s['simulate_s']:.1f} s, "

@@ -103,14 +103,41 @@ def wrap_angle(a):
     return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
 
 
-def rotation_error_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
-    """Geodesic angle between the rotations of two poses, in degrees."""
-    R = T_a[:3, :3].T @ T_b[:3, :3]
-    return float(np.degrees(Rotation.from_matrix(R).magnitude()))
+def rotation_error_deg(T_a: np.ndarray, T_b: np.ndarray):
+    """Geodesic angle ∠(R_aᵀ R_b) in degrees, in [0, 180]: a float for two poses, an array for stacks (…, 4, 4)."""
+    Ra = np.asarray(T_a, float)[..., :3, :3]
+    Rb = np.asarray(T_b, float)[..., :3, :3]
+    R = np.swapaxes(Ra, -1, -2) @ Rb
+    ang = np.degrees(Rotation.from_matrix(R.reshape(-1, 3, 3)).magnitude())
+    return float(ang[0]) if R.ndim == 2 else ang.reshape(R.shape[:-2])
 
 
-def translation_error(T_a: np.ndarray, T_b: np.ndarray) -> float:
-    return float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]))
+def translation_error(T_a: np.ndarray, T_b: np.ndarray):
+    """‖t_a − t_b‖ in metres: a float for two poses, an array for stacks (…, 4, 4)."""
+    d = np.linalg.norm(np.asarray(T_a, float)[..., :3, 3] - np.asarray(T_b, float)[..., :3, 3], axis=-1)
+    return float(d) if d.ndim == 0 else d
+
+
+def thin_by_distance(positions: np.ndarray, spacing_m: float, *, from_every_kept: bool = False) -> np.ndarray:
+    """Indices of ``positions`` kept in order, the first always: each kept one lies at least ``spacing_m`` from the
+    last kept one, or with ``from_every_kept`` from every kept one (a route that passes a place twice keeps it
+    once). ``spacing_m`` ≤ 0 keeps all."""
+    if spacing_m <= 0 or len(positions) == 0:
+        return np.arange(len(positions), dtype=np.int64)
+    keep = [0]
+    for i in range(1, len(positions)):
+        if from_every_kept:
+            far = np.min(np.linalg.norm(positions[keep] - positions[i], axis=1)) >= spacing_m
+        else:
+            far = np.linalg.norm(positions[i] - positions[keep[-1]]) >= spacing_m
+        if far:
+            keep.append(i)
+    return np.asarray(keep, dtype=np.int64)
+
+
+def pose_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    """(translation m, rotation deg) between an estimated and a true pose."""
+    return translation_error(T_est, T_true), rotation_error_deg(T_est, T_true)
 
 
 def interpolate_poses(times: np.ndarray, poses: np.ndarray, query_times: np.ndarray) -> np.ndarray:

@@ -287,8 +287,10 @@ class MapPartitioner:
         # A beam samples at most half-way to its neighbour.
         self.half_spacing_deg = 0.5 * float(np.min(np.diff(beams))) if len(beams) > 1 else 0.5 * lidar.fov_deg
 
-    def submap(self, pose: np.ndarray) -> np.ndarray:
-        """Visible map points around ``pose``, in the pose's local frame, float32 (M, 3)."""
+    def submap(self, pose: np.ndarray, fill_gaps: bool = True) -> np.ndarray:
+        """Visible map points around ``pose``, in the pose's local frame, float32 (M, 3). ``fill_gaps`` False:
+        no copies of near points into the columns between them (a view for registration, where copies turned
+        about the sensor would lie off the surfaces)."""
         x, y, z, voxel = self._local_crop(pose)
         if not self.config.visibility:
             local = np.column_stack([x, y, z])
@@ -298,7 +300,10 @@ class MapPartitioner:
         x, y, z, r, v, u, voxel = self._visible_candidates(x, y, z, voxel)
         # One pass does both occlusion and sampling (see _visible_candidates); the nearest point per
         # (beam, column) wins.
-        src, shift = self._fill_near_gaps(x, y, voxel)
+        if fill_gaps:
+            src, shift = self._fill_near_gaps(x, y, voxel)
+        else:
+            src, shift = np.arange(len(x)), np.zeros(len(x), dtype=np.int64)
         n, cols = len(x), self.spec.cols
         # Entries [0, n) are the points themselves (shift 0), the rest their copies.
         flat = np.empty(len(src), dtype=np.int64)

@@ -17,6 +17,7 @@ translation down in every direction).
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -24,7 +25,7 @@ import numpy as np
 import small_gicp
 from scipy.spatial import cKDTree
 
-from threedeg.geometry import invert
+from threedeg.geometry import pose_error as relative_pose_error  # noqa: F401 (the name its callers use)
 
 
 @dataclass(frozen=True)
@@ -45,24 +46,16 @@ class RefineConfig:
     coarse_base_m: float = 1.5
     coarse_slope_m: float = 3.0
     coarse_range_m: tuple[float, float] = (1.5, 2.0)
-    # Measured on the simulated tunnel (benchmarks/bench_engine.py, tuning notes in the report): VGICP
-    # finds its correspondences by a voxel lookup, ~2–3 ms for 10 iterations from any seed, and converges
-    # from 1.5 m / 8° off; GICP's k-d tree search is 20× slower for scan points that a wrong seed puts in
-    # the rock. So: VGICP first (it also rejects wrong seeds cheaply), then a short GICP for precision.
-    # Starting at 2 m voxels (rather than 1–1.5 m) turned 2/60 seeds 0.6–1.1 m off that fell into a tunnel
-    # feature 4 m away into successes, for +1.7 ms.
+    # VGICP first (a voxel lookup: cheap from any seed, and it rejects wrong seeds cheaply), then a short GICP
+    # for precision (docs/tuning.md, registration.stages).
     stages: tuple[RegistrationStage, ...] = field(default_factory=lambda: (
         RegistrationStage(0.0, "VGICP", 10),
         RegistrationStage(1.0, "VGICP", 6),
         RegistrationStage(0.5, "GICP", 5),
     ))
     vgicp_resolutions_m: tuple[float, ...] = (1.0, 1.5, 2.0)  # voxel maps prepared once
-    # After each stage: give up on the hypothesis when fewer of the scan's points than this found a
-    # correspondence (measured after VGICP: wrong seeds 0.14–0.55, right ones ≥ 0.95).
-    min_stage_inliers: float = 0.6
-    # One thread: a query's registrations are small (a few thousand points), and OpenMP threads that wait at
-    # barriers on a shared 2-core CPU made a query 35× slower in wall time (measured under load 10–15).
-    num_threads: int = 1
+    min_stage_inliers: float = 0.6  # after a stage, fewer of the scan's points with a correspondence: give up
+    num_threads: int = 1  # a query's registrations are small: OpenMP barriers cost more than they give
     probe_points: int = 300  # scan points of the early fitness test before the fine stage
 
     def coarse_threshold(self, descriptor_distance: float) -> float:
@@ -76,20 +69,27 @@ class VerificationConfig:
 
     inlier_m: float = 0.6  # an inlier's nearest map point lies within this (about a map voxel)
     plane_m: float = 0.15  # …and the point lies within this of that point's tangent plane
-    # Inlier fraction a pose needs. None: the database's calibrated gate (build-db measures it), else this.
+    # Inlier fraction a pose needs, and the largest RMS point-to-plane distance of its inliers. None: the
+    # database's calibrated bounds (build-db measures them on the map); the fallbacks serve an uncalibrated one.
     min_fitness: float | None = None
-    fallback_min_fitness: float = 0.93  # the gate of a database that carries no calibration
-    max_rmse_m: float = 0.05  # RMS point-to-plane distance of the inliers
+    max_rmse_m: float | None = None
+    fallback_min_fitness: float = 0.93
+    fallback_max_rmse_m: float = 0.05
     # λ_min of (1/N) Σ n nᵀ over the inliers' map normals (Gelfand et al. 3DIM 2003; Zhang et al. ICRA 2016):
     # ≈ 0 along a direction no surface constrains, e.g. the axis of a featureless corridor.
     min_lambda: float = 0.05
     min_scan_points: int = 100
 
-    def gate(self, calibrated: float | None) -> float:
-        """The fitness gate in force: this config's, else the database's calibrated one, else the fallback."""
-        if self.min_fitness is not None:
-            return float(self.min_fitness)
-        return float(calibrated) if calibrated is not None else float(self.fallback_min_fitness)
+    def resolved(self, calibration: FitnessCalibration | None = None) -> VerificationConfig:
+        """The bounds in force: this config's where set, else the calibration's, else the fallbacks."""
+        from dataclasses import replace
+
+        fitness, rmse = self.min_fitness, self.max_rmse_m
+        if fitness is None:
+            fitness = calibration.gate if calibration is not None else self.fallback_min_fitness
+        if rmse is None:
+            rmse = calibration.max_rmse_m if calibration is not None else self.fallback_max_rmse_m
+        return replace(self, min_fitness=float(fitness), max_rmse_m=float(rmse))
 
 
 @dataclass(frozen=True)
@@ -139,8 +139,9 @@ class PreparedMap:
         else:
             self.cloud = small_gicp.voxelgrid_sampling(pts, config.map_voxel_m, config.num_threads)
         self.tree = small_gicp.KdTree(self.cloud, config.num_threads)
+        # Once per process and per point independent: every core helps the cold start, unlike a query's stages.
         small_gicp.estimate_normals_covariances(self.cloud, self.tree, config.covariance_neighbors,
-                                                config.num_threads)
+                                                max(config.num_threads, os.cpu_count() or 1))
         self._points = np.ascontiguousarray(self.cloud.points()[:, :3])
         self._normals = np.ascontiguousarray(self.cloud.normals()[:, :3])
         self.scipy_tree = cKDTree(self._points, leafsize=16, balanced_tree=False, compact_nodes=False)
@@ -219,25 +220,32 @@ class NearMapGrid:
         self.radius_m = float(radius_m)
         self.cell = self.radius_m / 2.0
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        occupied = np.unique(np.floor(pts / self.cell).astype(np.int64), axis=0)
         reach = 2  # cells: centre distance ≤ radius_m = 2 cells
         r = np.arange(-reach, reach + 1)
         offsets = np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
         offsets = offsets[np.einsum("ij,ij->i", offsets, offsets) <= reach * reach]
-        if len(occupied) == 0:
-            occupied = np.zeros((0, 3), np.int64)
-        self.lo = (occupied.min(axis=0) if len(occupied) else np.zeros(3, np.int64)) - reach
-        self.dims = (occupied.max(axis=0) + reach + 1 - self.lo) if len(occupied) else np.ones(3, np.int64)
-        marked = (occupied[:, None, :] + offsets[None]).reshape(-1, 3) - self.lo
-        flat = self._flat(marked)
+        cells = np.floor(pts / self.cell).astype(np.int64)
+        if len(cells) == 0:
+            self.lo, self.dims = np.full(3, -reach, np.int64), np.ones(3, np.int64)
+        else:
+            self.lo = cells.min(axis=0) - reach
+            self.dims = cells.max(axis=0) + reach + 1 - self.lo
         total = int(np.prod(self.dims))
         self.dense = total <= self.dense_limit_cells
+        # Flat offsets are valid: the grid's margin (reach cells on every side) keeps every neighbour inside.
+        flat_offsets = self._flat(offsets)
         if self.dense:
+            # Occupied cells deduplicated by a bit array rather than a sort: the build is linear in the map.
+            occupied = np.zeros(total, dtype=bool)
+            occupied[self._flat(cells - self.lo)] = True
+            occupied = np.flatnonzero(occupied)
             bits = np.zeros(total, dtype=bool)
-            bits[flat] = True
+            for off in flat_offsets:
+                bits[occupied + off] = True
             self._bits = np.packbits(bits, bitorder="little")
         else:
-            self._keys = np.unique(flat)
+            occupied = np.unique(self._flat(cells - self.lo))
+            self._keys = np.unique((occupied[:, None] + flat_offsets[None]).reshape(-1))
 
     def _flat(self, k: np.ndarray) -> np.ndarray:
         return (k[:, 0] * self.dims[1] + k[:, 1]) * self.dims[2] + k[:, 2]
@@ -343,12 +351,11 @@ class RefineOutcome:
 
 
 def verify(prepared: PreparedMap, scan: PreparedScan, pose: np.ndarray,
-           config: VerificationConfig = VerificationConfig(), min_fitness: float | None = None) -> Verification:
+           config: VerificationConfig = VerificationConfig()) -> Verification:
     """The accept/reject test of a pose: enough of the scan lies on the map's surfaces (inlier fraction),
     closely (point-to-plane RMS), and those surfaces constrain the translation in every direction
-    (λ_min of the inliers' normal matrix): a featureless corridor fits anywhere along its axis.
-    ``min_fitness``: the gate in force (a database's calibrated one); None: ``config.gate(None)``."""
-    gate = config.gate(None) if min_fitness is None else float(min_fitness)
+    (λ_min of the inliers' normal matrix): a featureless corridor fits anywhere along its axis."""
+    config = config.resolved() if config.min_fitness is None or config.max_rmse_m is None else config
     pts = scan.points
     if len(pts) < config.min_scan_points:
         return Verification(0.0, float("inf"), False, reason="too-few-points")
@@ -357,7 +364,7 @@ def verify(prepared: PreparedMap, scan: PreparedScan, pose: np.ndarray,
     rmse = float(np.sqrt(np.mean(plane[inl] ** 2))) if inl.any() else float("inf")
     lam, axis = degeneracy(prepared.normals_of(idx[inl]))
     axis = tuple(round(float(x), 4) for x in axis * (1 if axis[np.argmax(np.abs(axis))] >= 0 else -1))
-    if fitness < gate:
+    if fitness < config.min_fitness:
         reason = "low-fitness"
     elif rmse > config.max_rmse_m:
         reason = "high-rmse"
@@ -391,8 +398,7 @@ def probe_fitness(prepared: PreparedMap, probe: np.ndarray, pose: np.ndarray,
 
 def refine(prepared: PreparedMap, scan: PreparedScan, T0: np.ndarray, descriptor_distance: float = 0.0,
            config: RefineConfig = RefineConfig(), give_up_below: float = 0.0,
-           verification: VerificationConfig = VerificationConfig(), min_fitness: float | None = None
-           ) -> RefineOutcome:
+           verification: VerificationConfig = VerificationConfig()) -> RefineOutcome:
     """Register ``scan`` (sensor frame) to the map from ``T0`` (T_map_sensor) through the coarse-to-fine
     stages, then verify the final pose.
 
@@ -428,7 +434,7 @@ def refine(prepared: PreparedMap, scan: PreparedScan, T0: np.ndarray, descriptor
             break
         converged = bool(res.converged)
         iterations += int(res.iterations)
-    return RefineOutcome(T, converged, verify(prepared, scan, T, verification, min_fitness), iterations)
+    return RefineOutcome(T, converged, verify(prepared, scan, T, verification), iterations)
 
 
 def crop_map(points: np.ndarray, centre: np.ndarray, radius_m: float) -> np.ndarray:
@@ -437,8 +443,51 @@ def crop_map(points: np.ndarray, centre: np.ndarray, radius_m: float) -> np.ndar
     return points[d2 <= radius_m * radius_m]
 
 
-def relative_pose_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
-    """(translation m, rotation deg) of T_true⁻¹ T_est."""
-    D = invert(T_true) @ T_est
-    ang = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
-    return float(np.linalg.norm(D[:3, 3])), float(ang)
+@dataclass(frozen=True)
+class FitnessCalibration:
+    """How this map fits a right pose and a wrong one, measured by ``build-db`` (threedeg.calibrate): the
+    fitness gate it derives and P(right | fitness) as a logistic curve, both stored in the database."""
+
+    gate: float  # inlier fraction a pose needs on this map
+    max_rmse_m: float  # …and the largest RMS point-to-plane distance of its inliers
+    slope: float  # P(right | f) = 1 / (1 + exp(-(slope · f + offset)))
+    offset: float
+    right: tuple[float, ...] = ()  # 5/25/50/75/95th percentiles of the right poses' fitness
+    wrong: tuple[float, ...] = ()  # …and of the wrong ones'
+    samples: tuple[int, int] = (0, 0)  # (right, wrong) registrations measured
+
+    def p_right(self, fitness: float | None) -> float:
+        if fitness is None or not np.isfinite(fitness):
+            return 0.0
+        return float(1.0 / (1.0 + np.exp(-np.clip(self.slope * fitness + self.offset, -50.0, 50.0))))
+
+    def confidence(self, fitness: float, rival_fitness: float | None = None) -> float:
+        """P(the answer is right and its best rival, a pose far from it, is not)."""
+        return self.p_right(fitness) * (1.0 - self.p_right(rival_fitness))
+
+    def to_dict(self) -> dict:
+        return {"gate": self.gate, "max_rmse_m": self.max_rmse_m, "slope": self.slope, "offset": self.offset,
+                "right": list(self.right), "wrong": list(self.wrong), "samples": list(self.samples)}
+
+    @classmethod
+    def from_dict(cls, d) -> FitnessCalibration:
+        """ValueError/TypeError for anything but finite numbers in range (the caller names the file)."""
+        keys = {"gate", "max_rmse_m", "slope", "offset", "right", "wrong", "samples"}
+        if not isinstance(d, dict) or set(d) != keys:
+            raise ValueError(f"'calibration' must hold {', '.join(sorted(keys))}")
+        if not isinstance(d["right"], list) or not isinstance(d["wrong"], list):
+            raise ValueError("calibration percentiles must be lists")
+        nums = [d["gate"], d["max_rmse_m"], d["slope"], d["offset"], *d["right"], *d["wrong"]]
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in nums):
+            raise ValueError("calibration values must be finite numbers")
+        if not 0.0 < d["gate"] <= 1.0:
+            raise ValueError(f"calibration gate {d['gate']} is not an inlier fraction in (0, 1]")
+        if not 0.0 < d["max_rmse_m"] <= 1.0:
+            raise ValueError(f"calibration max_rmse_m {d['max_rmse_m']} is not a residual in metres")
+        samples = d["samples"]
+        if (not isinstance(samples, list) or len(samples) != 2
+                or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in samples)):
+            raise ValueError("calibration samples must be two counts")
+        return cls(float(d["gate"]), float(d["max_rmse_m"]), float(d["slope"]), float(d["offset"]),
+                   tuple(map(float, d["right"])),
+                   tuple(map(float, d["wrong"])), (samples[0], samples[1]))

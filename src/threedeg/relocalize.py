@@ -55,7 +55,7 @@ class TooFewPoints(InputError):
 
 
 # ------------------------------------------------------------------------------------ named types
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # identity: it holds an array
 class Hypothesis:
     """One seed: a place (a row of the database) turned by one yaw, with its cheap scores."""
 
@@ -67,7 +67,7 @@ class Hypothesis:
     priority: float  # the registration order: prescore less the descriptor penalty
 
 
-@dataclass
+@dataclass(eq=False)
 class Attempt:
     """One registration of a hypothesis and its verification."""
 
@@ -165,6 +165,9 @@ class RelocalizationResult:
     rejected: Verification | None = None  # the verification of that best rejected pose
     rejections: dict = field(default_factory=dict)  # reason → count over all registrations
     rival_pose: np.ndarray | None = None  # "ambiguous": the other pose that fits alike
+    # P(right) from the database's calibration: the fit's, times the chance that the best rival is wrong.
+    confidence: float | None = None
+    margin: float | None = None  # fitness over the best registered pose far from the answer (the fitness: none)
 
     def describe_reason(self) -> str:
         """One human line on why the scan was not localized ("" when it was)."""
@@ -206,6 +209,8 @@ class RelocalizationResult:
         out["timing_ms"] = {k: _num(self.timing_ms.get(k, 0.0), 3) for k in ("total", "descriptor", "search",
                                                                            "refine")}
         out["reason"] = self.reason
+        out["confidence"] = _num(self.confidence, 4)
+        out["margin"] = _num(self.margin, 4)
         return out
 
 
@@ -246,11 +251,11 @@ class Relocalizer:
         self.settings = settings = settings or Settings()
         self.search = settings.search
         self.rivals = settings.rivals
-        self.verification = settings.verification
+        self.calibration = db.calibration
+        self.verification = settings.verification.resolved(db.calibration)  # the map's bounds, unless set
         # The stored map was thinned with the database's voxel: registration keeps that, the rest is ours.
         self.refine_config = replace(settings.registration, map_voxel_m=db.config.refine.map_voxel_m)
         self.paper_config = PaperRefineConfig(num_threads=self.refine_config.num_threads)
-        self.min_fitness = self.verification.gate(getattr(db, "fitness_gate", None))
         self.prepared = db.prepared_map  # built once here, not on the first query
         self.prepared.prepare_voxelmaps()
         self.prepared.near_grid(self.search.prescore_m)
@@ -318,6 +323,9 @@ class Relocalizer:
         ranking = self.rank(obs, probe, top_k)
         t1 = time.perf_counter()
         trail = self.register_until_confident(obs, scan, ranking.hypotheses)
+        if not trail.verified and not trail.degenerate_stop and self.search.reach_m > 0:
+            # No place's own pose was near enough: the scan may lie off the trajectory.
+            self.register_until_confident(obs, scan, self.reach(ranking, probe), trail, self.search.reach_attempts)
         if trail.verified and self.rivals.attempts > 0:
             self.look_for_rivals(obs, scan, probe, trail)
         decision = decide(trail, self.rivals)
@@ -384,23 +392,26 @@ class Relocalizer:
         return yaw, second
 
     # ------------------------------------------------------------------------------- 2. register
-    def register_until_confident(self, obs: Observation, scan, hypotheses: list[Hypothesis]) -> Trail:
-        """Register hypotheses best first until one verifies confidently, the attempts run out, or the
-        remaining seeds are hopeless."""
+    def register_until_confident(self, obs: Observation, scan, hypotheses: list[Hypothesis], trail: Trail | None = None,
+                                 budget: int | None = None) -> Trail:
+        """Register hypotheses best first (into ``trail``, a new one by default) until one verifies
+        confidently, ``budget`` registrations ran (search.max_attempts), or the remaining seeds are hopeless."""
         cfg = self.search
-        trail = Trail()
-        landed: list[np.ndarray] = []  # where this query's registrations converged
+        trail = Trail() if trail is None else trail
+        budget = cfg.max_attempts if budget is None else budget
+        first = len(trail.attempts)
+        landed = [a.pose for a in trail.attempts]  # where this query's registrations converged
         skipped: list[Hypothesis] = []
         stop = len(hypotheses)
         for n, h in enumerate(hypotheses):
-            if h.prescore < cfg.min_prescore or len(trail.attempts) >= cfg.max_attempts:
+            if h.prescore < cfg.min_prescore or len(trail.attempts) - first >= budget:
                 stop = n
                 break
             # A seed next to where an earlier registration landed would only repeat it.
             if any(_near(h.seed, pose, cfg.same_seed_m, cfg.same_seed_deg) for pose in landed):
                 skipped.append(h)
                 continue
-            attempt = self._register(obs, scan, h, cfg.give_up_below)
+            attempt = self.register(obs, scan, h, cfg.give_up_below)
             trail.attempts.append(attempt)
             landed.append(attempt.pose)
             if not attempt.accepted and attempt.reason == "degenerate" and cfg.stop_when_degenerate \
@@ -411,22 +422,43 @@ class Relocalizer:
                 break
             best = trail.best_verified()
             if best is not None and (best.fitness >= cfg.confident_fitness
-                                     or len(trail.attempts) >= cfg.settle_attempts):
+                                     or len(trail.attempts) - first >= cfg.settle_attempts):
                 stop = n + 1
                 break
-        trail.untried = [h for h in [*skipped, *hypotheses[stop:]] if h.prescore >= cfg.min_prescore]
+        trail.untried.extend(h for h in [*skipped, *hypotheses[stop:]] if h.prescore >= cfg.min_prescore)
         return trail
 
-    def _register(self, obs: Observation, scan, h: Hypothesis, give_up_below: float = 0.0,
-                  rival: bool = False) -> Attempt:
+    def reach(self, ranking: Ranking, probe: np.ndarray) -> list[Hypothesis]:
+        """Seeds off the trajectory: the best-ranked places' seeds moved on a horizontal grid around them (a
+        scan up to reach_m from any map pose, farther than registration converges from), pre-scored and ordered
+        like the others."""
+        cfg = self.search
+        base = [h for h in ranking.hypotheses if h.rank < cfg.reach_places]
+        r = np.arange(-cfg.reach_m, cfg.reach_m + 1e-9, cfg.reach_step_m)
+        grid = np.stack(np.meshgrid(r, r, indexing="ij"), -1).reshape(-1, 2)
+        norm = np.linalg.norm(grid, axis=1)
+        grid = grid[(norm <= cfg.reach_m) & (norm >= cfg.reach_step_m / 2)]  # the place's own seed was tried
+        if not base or not len(grid):
+            return []
+        seeds = np.repeat(np.stack([h.seed for h in base]), len(grid), axis=0)
+        seeds[:, :2, 3] += np.tile(grid, (len(base), 1))
+        scores = self.prepared.near_grid(cfg.prescore_m).share_near(probe, seeds)
+        parent = np.repeat(np.arange(len(base)), len(grid))
+        distance = np.array([h.distance for h in base])[parent]
+        priority = scores - cfg.descriptor_weight * (distance - min(h.distance for h in base))
+        order = np.lexsort((np.arange(len(seeds)), -np.round(priority, 3)))
+        return [Hypothesis(base[parent[j]].row, base[parent[j]].rank, float(distance[j]), seeds[j], float(scores[j]),
+                           float(priority[j])) for j in order]
+
+    def register(self, obs: Observation, scan, h: Hypothesis, give_up_below: float = 0.0,
+                 rival: bool = False) -> Attempt:
         """Register the scan from the hypothesis's seed and verify it."""
         db, cfg = self.db, self.refine_config
         if self.search.refiner == "paper":
             pose = refine_paper(db.map_points, obs.points, h.seed, db.poses[h.row][:3, 3], self.paper_config)
-            out = RefineOutcome(pose, True, verify(self.prepared, scan, pose, self.verification, self.min_fitness), 0)
+            out = RefineOutcome(pose, True, verify(self.prepared, scan, pose, self.verification), 0)
         else:
-            out = refine(self.prepared, scan, h.seed, h.distance, cfg, give_up_below, self.verification,
-                         self.min_fitness)
+            out = refine(self.prepared, scan, h.seed, h.distance, cfg, give_up_below, self.verification)
         shift = float(np.linalg.norm(out.pose[:3, 3] - db.poses[h.row][:3, 3]))
         return Attempt(h, out, bool(out.verification.accepted and shift <= self.search.max_shift_m), rival)
 
@@ -455,7 +487,7 @@ class Relocalizer:
             if exact[1 + j] < cfg.prescore_ratio * exact[0]:
                 continue  # it overlaps the scan much less than the accepted seed did: not an alias
             tried += 1
-            trail.attempts.append(self._register(obs, scan, away[j], cfg.give_up * accepted.fitness, rival=True))
+            trail.attempts.append(self.register(obs, scan, away[j], cfg.give_up * accepted.fitness, rival=True))
 
     def _rival_seeds(self, trail: Trail, accepted: Attempt) -> list[Hypothesis]:
         """Untried seeds away from the accepted pose, nearest in q first (to the scan or to the accepted
@@ -499,8 +531,12 @@ class Relocalizer:
             counts["ambiguous"] = counts.get("ambiguous", 0) + 1
             return RelocalizationResult(False, reason="ambiguous", rejected=best.verification,
                                         rival_pose=decision.rival.pose, **common)
+        rival = best_rival(trail, best, self.rivals)
+        rival_fitness = None if rival is None else rival.fitness
+        confidence = None if self.calibration is None else self.calibration.confidence(best.fitness, rival_fitness)
         return RelocalizationResult(True, pose=best.pose, place=int(self.db.place_ids[best.hypothesis.row]),
-                                    fitness=best.fitness, rmse=best.verification.rmse, **common)
+                                    fitness=best.fitness, rmse=best.verification.rmse, confidence=confidence,
+                                    margin=best.fitness - (rival_fitness or 0.0), **common)
 
 
 # ------------------------------------------------------------------------------------ 4. decide
@@ -519,6 +555,13 @@ def decide(trail: Trail, cfg) -> Decision:
         if dt > cfg.apart_m or dr > cfg.apart_deg:
             return Decision(best, other, "ambiguous")
     return Decision(best)
+
+
+def best_rival(trail: Trail, best: Attempt, cfg) -> Attempt | None:
+    """The best-fitting registered pose far from ``best`` that was not rejected for its geometry alone."""
+    far = [a for a in trail.attempts if a is not best and a.reason in ("", "low-fitness")
+           and not _near(a.pose, best.pose, cfg.apart_m, cfg.apart_deg)]
+    return max(far, key=lambda a: a.fitness) if far else None
 
 
 def _near(a: np.ndarray, b: np.ndarray, max_m: float, max_deg: float) -> bool:
@@ -567,6 +610,7 @@ def format_result(result: RelocalizationResult) -> str:
                 f"best fitness {best:.2f}{': ' + why if why else ''} ({t['total']:.0f} ms)")
     x, y, z = result.pose[:3, 3]
     return (f"localized at place {result.place}: x={x:.2f} y={y:.2f} z={z:.2f} m, "
-            f"yaw={np.degrees(yaw_of(result.pose)):.1f}°, fitness {result.fitness:.2f}, "
+            f"yaw={np.degrees(yaw_of(result.pose)):.1f}°, fitness {result.fitness:.2f}"
+            f"{'' if result.confidence is None else f', confidence {result.confidence:.2f}'}, "
             f"rmse {result.rmse:.3f} m ({t['total']:.0f} ms: descriptor {t['descriptor']:.0f}, "
             f"search {t['search']:.0f}, refine {t['refine']:.0f})")

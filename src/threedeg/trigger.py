@@ -142,13 +142,15 @@ def run_stream(source, relocalizer, trigger: EventTrigger, top_k: int = 10):
 
 
 def cmd_run(source: Path, db: Path, trigger: str = "junction", out: Path | None = None, top_k: int = 10,
-            lidar_topic: str | None = None) -> int:
+            lidar_topic: str | None = None, config: Path | None = None) -> int:
     """``threedeg run``: JSON Lines over a scan source; exit 1 when re-localizations were triggered and none
     succeeded, else 0."""
+    from threedeg.config import load_settings
     from threedeg.database import PlaceDatabase
     from threedeg.io.datasets import open_scan_source
     from threedeg.relocalize import Relocalizer
 
+    settings = load_settings(config)
     config = TriggerConfig(mode=trigger)
     if top_k < 1:
         raise InputError(f"--top-k must be ≥ 1, not {top_k}")
@@ -160,7 +162,7 @@ def cmd_run(source: Path, db: Path, trigger: str = "junction", out: Path | None 
     if config.mode == "junction" and not database.model.has_classifier:
         raise InputError(f"{db}: the database's model ({database.model.variant}) has no classifier; "
                          "use --trigger always")
-    reloc = Relocalizer(database)
+    reloc = Relocalizer(database, settings)
     trig = EventTrigger(config)
     counts = {"scans": 0, "fired": 0, "failed": 0, "skipped": 0}
 

@@ -66,7 +66,7 @@ def test_database_missing_array_and_json(db_copy, scan_path):
 
 
 @pytest.mark.parametrize("edit", [
-    pytest.param(lambda h: h.update(format_version=2), id="future-version"),
+    pytest.param(lambda h: h.update(format_version=3), id="future-version"),
     pytest.param(lambda h: h.update(format_version="1"), id="version-as-string"),
     pytest.param(lambda h: h.update(format="something-else"), id="other-format"),
     pytest.param(lambda h: h.update(lidar="vlp16"), id="lidar-not-a-mapping"),

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from threedeg.errors import InputError
+from threedeg.evaluate.metrics import CLASSES
 from threedeg.evaluate.report import SUMMARY_ROWS, _fmt, lookup, write_report
 from threedeg.evaluate.resources import ResourceMonitor, cpu_seconds
 from threedeg.evaluate.runner import MethodRun, QueryRecord, iter_queries
@@ -101,7 +102,7 @@ def print_tables(name: str, summary: dict, notes: list[str], console=None) -> No
     console.print(t)
     if summary.get("classifier_recall"):
         c = Table(title="classifier recall per class")
-        for cls in ("straight", "junction", "turn", "mean"):
+        for cls in (*CLASSES, "mean"):
             c.add_column(cls, justify="right")
         c.add_row(*[_fmt(summary["classifier_recall"].get(k), pct=True) for k in ("straight", "junction",
                                                                                "turn", "mean")])

@@ -22,15 +22,14 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
-from threedeg.geometry import yaw_of_rotation
+from threedeg.geometry import rotation_error_deg, translation_error, yaw_of_rotation  # noqa: F401 (summary's)
+from threedeg.labels import CLASSES
 
 HIT_RADIUS_M = 3.0
 SUCCESS_TRANSLATION_M = 0.5
 SUCCESS_ROTATION_DEG = 5.0
 RECALL_KS = tuple(range(1, 26))
-CLASSES = ("straight", "junction", "turn")
 
 
 # ----------------------------------------------------------------------------------------- retrieval
@@ -99,19 +98,7 @@ def mean_std(values) -> tuple[float, float]:
 
 
 # ----------------------------------------------------------------------------------------- pose
-def translation_errors(T_est: np.ndarray, T_true: np.ndarray) -> np.ndarray:
-    """‖t_est − t_true‖ for stacks (N, 4, 4) (or single poses)."""
-    return np.linalg.norm(np.asarray(T_est, float)[..., :3, 3] - np.asarray(T_true, float)[..., :3, 3], axis=-1)
-
-
-def rotation_errors_deg(T_est: np.ndarray, T_true: np.ndarray) -> np.ndarray:
-    """Geodesic angle ∠(R_estᵀ R_true) in degrees, in [0, 180], for stacks (N, 4, 4) (or single poses)."""
-    Re = np.asarray(T_est, float)[..., :3, :3]
-    Rt = np.asarray(T_true, float)[..., :3, :3]
-    single = Re.ndim == 2
-    R = np.swapaxes(Re, -1, -2) @ Rt
-    ang = np.degrees(Rotation.from_matrix(R.reshape(-1, 3, 3)).magnitude())
-    return ang[0] if single else ang.reshape(R.shape[:-2])
+# translation_error and rotation_error_deg (single poses or stacks) are threedeg.geometry's.
 
 
 def is_success(translation_err_m, rotation_err_deg, accepted=True) -> np.ndarray:

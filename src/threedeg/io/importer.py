@@ -23,10 +23,12 @@ from pathlib import Path
 import numpy as np
 
 from threedeg.errors import InputError
+from threedeg.geometry import thin_by_distance
 from threedeg.io.datasets import ScanSource, open_scan_source
 from threedeg.io.outputs import check_output_dir, staged_dir
 from threedeg.io.pointcloud import PointCloud, read_points, write_points
 from threedeg.io.topology_labels import TopologyLabelConfig, derive_labels
+from threedeg.labels import CLASSES
 from threedeg.lidar import LidarModel, resolve_lidar
 
 GENERATOR = "threedeg import 1"
@@ -50,18 +52,6 @@ def voxel_filter(points: np.ndarray, voxel_m: float) -> np.ndarray:
     sums = np.zeros((len(counts), 3))
     np.add.at(sums, inverse, points)
     return (sums / counts[:, None]).astype(np.float32)
-
-
-def thin_by_distance(positions: np.ndarray, spacing_m: float) -> np.ndarray:
-    """Indices of poses at least ``spacing_m`` of travel apart (the first always kept)."""
-    if len(positions) == 0:
-        return np.zeros(0, dtype=int)
-    keep, last = [0], positions[0]
-    for k in range(1, len(positions)):  # one step per pose, not per point
-        if np.linalg.norm(positions[k] - last) >= spacing_m:
-            keep.append(k)
-            last = positions[k]
-    return np.asarray(keep)
 
 
 def _scan_poses(src: ScanSource, bag: Path, pose_topic: str | None) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -154,7 +144,7 @@ def cmd_import(bag: Path, out: Path, lidar_topic: str | None = None, pose_topic:
                        map_timestamps=stamps[keep], scan_timestamps=stamps)
     if str(info.get("extrinsic", "")).startswith("none"):
         print(f"note: {info['extrinsic']}", file=sys.stderr)
-    counts = {k: label_list.count(k) for k in ("straight", "junction", "turn")}
+    counts = {k: label_list.count(k) for k in CLASSES}
     print(f"imported {n} scans, map {len(map_cloud)} points, {len(keep)} map poses, LiDAR "
           f"{model.name} ({model.beams} beams, {lidar_how}), labels {counts} → {out}", file=sys.stdout)
     return 0

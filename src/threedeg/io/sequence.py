@@ -17,8 +17,9 @@ from threedeg.errors import InputError
 from threedeg.io.files import require_regular_file
 from threedeg.io.pointcloud import PointCloud, atomic_write_bytes, list_scans, read_points, write_points
 from threedeg.io.trajectory import Trajectory, read_trajectory, write_tum
+from threedeg.labels import CLASSES
 
-LABELS = ("straight", "junction", "turn")
+LABELS = CLASSES  # the values of labels.csv and map_labels.csv
 
 
 @dataclass

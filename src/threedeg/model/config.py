@@ -9,11 +9,11 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 from threedeg.errors import InputError
+from threedeg.labels import CLASSES  # noqa: F401 (the model's classes: runtime, export, training)
 from threedeg.lidar import LidarModel, resolve_lidar
 from threedeg.projection import RangeImageSpec
 
 VARIANTS = ("oreos", "3deg", "3deg-eq")
-CLASSES = ("straight", "junction", "turn")
 FORMAT_VERSION = 1
 
 

@@ -20,8 +20,10 @@ import numpy as np
 
 from threedeg import __version__
 from threedeg.errors import InputError
+from threedeg.geometry import thin_by_distance
 from threedeg.io.outputs import check_output_dir, staged_dir
 from threedeg.io.sequence import write_sequence
+from threedeg.labels import CLASSES
 from threedeg.lidar import LidarModel, resolve_lidar
 from threedeg.sim.labels import LabelConfig, label_positions
 from threedeg.sim.raycast import NoiseConfig, Raycaster, ScanFarm, scan_rng
@@ -84,15 +86,6 @@ def _roof_function(raycaster: Raycaster):
         return z_floor + 0.3 + dist
 
     return roof_z
-
-
-def _thin_places(positions: np.ndarray, min_gap: float) -> np.ndarray:
-    """Indices of places kept in order, skipping one within min_gap of an already kept place."""
-    kept = [0] if len(positions) else []
-    for i in range(1, len(positions)):
-        if np.min(np.linalg.norm(positions[kept] - positions[i], axis=1)) >= min_gap:
-            kept.append(i)
-    return np.asarray(kept, dtype=np.int64)
 
 
 def _progress(enabled: bool, total: int, description: str):
@@ -237,7 +230,7 @@ def _sequence_meta(world: World, seed: int, lid: LidarModel, plat, other, spacin
                 "scan_step_m": round(map_step, 4), "places": n_places,
                 "pose_noise_m": config.map_pose_noise_m, "pose_noise_deg": config.map_pose_noise_deg,
                 "route_length_m": round(route_len, 2)},
-        "queries": q_meta, "label_counts": {k: labels.count(k) for k in ("straight", "junction", "turn")},
+        "queries": q_meta, "label_counts": {k: labels.count(k) for k in CLASSES},
         "world_info": world.info,
     }
     if style is not None:
@@ -281,7 +274,7 @@ def simulate_world(world: World, out: Path, *, seed: int = 0, lidar: str | Lidar
         map_poses, map_t = poses_along(route, plat, streams[0], 0.0, config.map_wander_frac, floor_z,
                                        roof_z=roof_z)
         places = np.arange(0, len(map_poses), per_place)
-        places = places[_thin_places(map_poses[places, :3, 3], 0.5 * spacing)]
+        places = places[thin_by_distance(map_poses[places, :3, 3], 0.5 * spacing, from_every_kept=True)]
         # Query traversals: poses first (cheap), scans after the map.
         scan_poses, scan_times, q_meta = _query_poses(terrain, plat, other, streams, config, queries, query_offset_m,
                                                       query_step, seed, map_poses[places], float(map_t[-1]) + 10.0)
