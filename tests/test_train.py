@@ -167,7 +167,7 @@ def test_yaw_augmented_training_makes_q_shift_tolerant(images):
     model = ThreeDEG(small("3deg"), 16, COLS)
     # Rolls from the whole circle from the first step (the paper's sampling): this is about augmentation
     # teaching q; the yaw head's roll curriculum (narrow rolls first) is tested on its own below.
-    cfg = TrainConfig(epochs=8, epochs_stage2=0, triplets_per_epoch=384, batch=32, lr=1e-3, threads=1,
+    cfg = TrainConfig(epochs=12, epochs_stage2=0, triplets_per_epoch=384, batch=32, lr=1e-3, threads=1,
                       yaw_curriculum_start=1.0)
 
     def gap():
