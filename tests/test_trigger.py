@@ -82,6 +82,8 @@ def test_run_always_writes_one_line_per_scan(stream):
     assert len(lines) == len(seq) and [r["scan"] for r in lines] == list(range(len(seq)))
     assert all(r["triggered"] for r in lines)
     assert all({"success", "pose", "candidates", "timing_ms"} <= set(r) for r in lines)
+    # Why it fired and, from locate, why a scan was not localized: two keys, neither hiding the other.
+    assert all(r["trigger"] == "always" and (r["reason"] is None) == r["success"] for r in lines)
     assert code == (0 if any(r["success"] for r in lines) else 1)
     assert not list(root.glob(".out.jsonl.*"))
 

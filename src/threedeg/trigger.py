@@ -115,7 +115,7 @@ class AtomicLines:
 
 
 def run_stream(source, relocalizer, trigger: EventTrigger, top_k: int = 10):
-    """Yield one JSON object per scan: "scan", "triggered" (and "reason"), and the locate fields when
+    """Yield one JSON object per scan: "scan", "triggered" (and "trigger": why it fired), and the locate fields when
     triggered. A scan with too few valid points (a dusty or blocked sensor) gets ``"skipped": "<why>"``
     and ``"triggered": false`` and the stream goes on; a scan the reader cannot read still ends it."""
     from threedeg.relocalize import TooFewPoints
@@ -132,7 +132,7 @@ def run_stream(source, relocalizer, trigger: EventTrigger, top_k: int = 10):
         fired = trigger.update(junction)
         rec = {"scan": int(scan.index), "timestamp": float(scan.timestamp), "triggered": bool(fired)}
         if fired:
-            rec["reason"] = trigger.reason
+            rec["trigger"] = trigger.reason  # not "reason": the locate fields' "reason" says why not localized
             res = relocalizer.locate_observation(obs, top_k)
             trigger.report(res.success)
             rec.update(res.to_json())
