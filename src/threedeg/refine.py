@@ -41,6 +41,9 @@ class RefineConfig:
     vgicp_voxel_m: float = 1.0  # voxel size of a VGICP stage without vgicp_resolutions_m
     scan_voxel_m: float = 0.5  # scan downsampling per query
     scan_max_range_m: float = 40.0  # beyond this a tunnel scan is sparse and adds little
+    # A denser scan is thinned (evenly strided) before the voxel grid: a 128-beam scan then costs what a
+    # 16-beam one does, and its 0.5 m voxels still hold dozens of points each.
+    scan_max_points: int = 32000  # (a VLP-16 sweep has at most 28,800)
     covariance_neighbors: int = 10
     # First-stage threshold from the descriptor distance d: clip(base + slope·d, lo, hi) metres.
     coarse_base_m: float = 1.5
@@ -312,6 +315,8 @@ def prepare_scan(points: np.ndarray, config: RefineConfig = RefineConfig()) -> P
     if config.scan_max_range_m > 0:
         keep = np.einsum("ij,ij->i", pts, pts) <= config.scan_max_range_m ** 2
         pts = pts if keep.all() else np.compress(keep, pts, axis=0)
+    if 0 < config.scan_max_points < len(pts):
+        pts = probe_points(pts, config.scan_max_points)
     pts = np.ascontiguousarray(pts, dtype=np.float64)
     cloud, tree = small_gicp.preprocess_points(pts, config.scan_voxel_m, config.covariance_neighbors,
                                                config.num_threads)
