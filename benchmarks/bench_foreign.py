@@ -28,6 +28,7 @@ the checkout; a world whose data is missing is reported as skipped.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import subprocess
@@ -70,6 +71,8 @@ WORLDS: list[ForeignWorld] = [
                  lidar="os0-64", platform="aerial", query_offset_m=2.0, seed=33),
     ForeignWorld("gm-kum-slam", "mines/gm-kum/GM-KUM.stl", {"name": "slam", "ghosts_per_100m": 2.0},
                  query_offset_m=3.0, seed=34),
+    ForeignWorld("gm-kum-default", "mines/gm-kum/GM-KUM.stl", {"name": "default"}, query_offset_m=3.0, seed=34,
+                 note="control: gm-kum-slam's world and queries, today's simulated map"),
     ForeignWorld("pittsburgh-voxel-5m", "mines/pittsburgh/pittsburgh_mine.dae", {"name": "voxel-centroid",
                  "voxel_m": 0.25}, query_offset_m=5.0, spacing_m=5.0, seed=35,
                  note="room and pillar: aliasing; places 5 m apart"),
@@ -198,7 +201,7 @@ def score(w: ForeignWorld, seq_dir: Path, db_dir: Path, log) -> dict:
     ok, wrong, answered, recall = map(np.asarray, (ok, wrong, answered, recall))
     n = len(ok)
     by_off = {}
-    for lo, hi in zip(OFF_BINS_M[:-1], OFF_BINS_M[1:]):
+    for lo, hi in itertools.pairwise(OFF_BINS_M):
         sel = (off >= lo) & (off < hi)
         if sel.any():
             by_off[f"{lo:g}-{hi:g}m" if np.isfinite(hi) else f">{lo:g}m"] = {"queries": int(sel.sum()),

@@ -71,7 +71,8 @@ def test_slam_map_trajectory_is_the_drifted_estimate_and_queries_are_in_its_fram
                             query_offset_m=2.0)
     meta = json.loads((out / "meta.json").read_text())
     route_m = meta["map"]["route_length_m"]
-    est, truth = read_trajectory(out / "map_trajectory.tum").poses, read_trajectory(out / "map_trajectory_truth.tum").poses
+    est = read_trajectory(out / "map_trajectory.tum").poses
+    truth = read_trajectory(out / "map_trajectory_truth.tum").poses
     shift = np.linalg.norm(est[:, :3, 3] - truth[:, :3, 3], axis=1)
     dyaw = np.degrees(np.abs(np.angle(np.exp(1j * (np.array([yaw_of(T) for T in est])
                                                    - np.array([yaw_of(T) for T in truth]))))))
