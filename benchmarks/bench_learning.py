@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 from recipe import BLIND_WORLDS, VAL_WORLDS
 
+from threedeg.evaluate.metrics import classifier_recall, confusion, consensus_yaw_errors, recall_and_yaw, roll_queries
 from threedeg.model.config import CLASSES
-from threedeg.model.metrics import classifier_recall, confusion, consensus_yaw_errors, recall_and_yaw, roll_queries
 from threedeg.model.runtime import DescriptorModel
 from threedeg.train.data import load_sequence_images
 

@@ -16,7 +16,7 @@ from threedeg.evaluate.baselines import (
 )
 from threedeg.evaluate.runner import CandidateRefiner, iter_queries, run_method
 from threedeg.evaluate.summary import summarize
-from threedeg.geometry import transform_points, yaw_pose
+from threedeg.geometry import pose_error, rotation_error_deg, transform_points, translation_error, yaw_pose
 from threedeg.io.sequence import Sequence
 
 
@@ -60,7 +60,7 @@ def test_scan_context_finds_a_submap_turned_by_a_random_yaw(world, scan_context,
         assert np.allclose(cands[0].initial_pose[:3, 3], truth[:3, 3])
         accepted, pose, _ = refiner(query, cands)
         assert accepted
-        assert M.translation_error(pose, truth) < 0.2 and M.rotation_error_deg(pose, truth) < 2.0
+        assert translation_error(pose, truth) < 0.2 and rotation_error_deg(pose, truth) < 2.0
 
 
 def test_refiner_with_an_oracle_candidate_localizes_simulated_scans(world, refiner):
@@ -72,7 +72,7 @@ def test_refiner_with_an_oracle_candidate_localizes_simulated_scans(world, refin
         cand = Candidate(place, yaw, traj.poses[place] @ yaw_pose(yaw), 0.0)
         accepted, pose, _ = refiner(q.points, [cand])
         assert accepted
-        assert M.is_success(M.translation_error(pose, q.true_pose), M.rotation_error_deg(pose, q.true_pose))
+        assert M.is_success(*pose_error(pose, q.true_pose))
 
 
 def test_run_method_records_and_summary(world, scan_context, refiner):

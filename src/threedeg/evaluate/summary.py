@@ -20,6 +20,7 @@ import math
 import numpy as np
 
 from threedeg.evaluate import metrics as M
+from threedeg.geometry import rotation_error_deg, translation_error
 
 JSON_RECALL_KS = ("1", "5", "10", "25")
 
@@ -55,8 +56,8 @@ def per_query_errors(records, place_poses: np.ndarray) -> dict[str, np.ndarray]:
             true_yaw = M.true_relative_yaw(place_poses[r.candidate_places[j]], r.true_pose)
             out["yaw_err_deg"][i] = M.yaw_error_deg(r.candidate_yaw_rad[j], true_yaw)
         if r.pose is not None:
-            out["t_err_m"][i] = M.translation_error(r.pose, r.true_pose)
-            out["r_err_deg"][i] = M.rotation_error_deg(r.pose, r.true_pose)
+            out["t_err_m"][i] = translation_error(r.pose, r.true_pose)
+            out["r_err_deg"][i] = rotation_error_deg(r.pose, r.true_pose)
     gt = out["has_gt"]
     out["evaluable"] = np.zeros(n, dtype=bool)
     if gt.any():

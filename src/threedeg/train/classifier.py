@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from threedeg.errors import InputError
+from threedeg.evaluate.metrics import classifier_recall, confusion
 from threedeg.model.config import CLASSES
-from threedeg.model.metrics import classifier_recall, confusion
 from threedeg.train.data import SequenceImages, check_lidar, load_sequence_images, open_training_sequence
 
 

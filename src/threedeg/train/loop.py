@@ -18,6 +18,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from threedeg.evaluate.metrics import classifier_recall, recall_and_yaw, roll_queries
 from threedeg.model.config import ModelConfig
 from threedeg.model.losses import (
     correlation_yaw_loss,
@@ -26,7 +27,6 @@ from threedeg.model.losses import (
     yaw_loss,
     yaw_to_shift,
 )
-from threedeg.model.metrics import classifier_recall, recall_and_yaw, roll_queries
 from threedeg.model.networks import ThreeDEG, correlation_logits
 from threedeg.model.yaw import yaw_from_features, yaw_from_head
 from threedeg.train.data import SequenceImages
