@@ -321,7 +321,7 @@ def db_case(pristine: Path, model_seed: Path, case: Path, rng: random.Random, gr
                 arr = np.zeros(3)
             try:
                 new, what = mutate_array(arr, rng, name)
-            except (IndexError, ValueError, TypeError):  # an earlier mutation left a shape this one cannot take
+            except (IndexError, ValueError, TypeError, OverflowError):  # a shape or dtype this one cannot take
                 new, what = np.zeros(3), f"{name} replaced by zeros(3)"
             _save(path, new)
             ops.append(what)

@@ -89,7 +89,7 @@ class LidarModel:
                 range_max_m=float(d["range_max_m"]),
                 elevations_deg=tuple(float(e) for e in (d.get("elevations_deg") or ())),
             )
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:  # OverflowError: int(inf)
             if isinstance(exc, InputError):
                 raise
             raise InputError(f"{source}: bad LiDAR field value ({exc})") from None

@@ -120,6 +120,17 @@ def test_another_onnx_graph_re_hashed_is_refused(db_copy, scan_path):
     assert_refused(cli("locate", scan_path, "--db", db_copy), "descriptor.onnx")
 
 
+def test_garbage_graph_re_hashed_leaves_stdout_clean(db_copy, scan_path):
+    """onnxruntime prints a provider-fallback notice to stdout for a file it cannot parse: not into --json."""
+    graph = bytearray((db_copy / "model" / "descriptor.onnx").read_bytes())
+    graph[58] = 0xB1  # a byte of a name that is no UTF-8 any more: onnxruntime retries, printing why
+    (db_copy / "model" / "descriptor.onnx").write_bytes(bytes(graph))
+    _rehash(db_copy)
+    r = cli("locate", scan_path, "--db", db_copy, "--json")
+    assert_refused(r, "descriptor.onnx")
+    assert r.stdout == ""
+
+
 @pytest.mark.parametrize("field,value", [("rows", 32), ("cols", 720), ("fov_up_deg", 95.0)])
 def test_image_config_the_graph_does_not_take_is_refused(db_copy, scan_path, field, value):
     cfg_path = db_copy / "model" / "config.json"

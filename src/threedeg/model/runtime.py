@@ -8,7 +8,9 @@ hash, so a tampered or mixed-up folder is refused rather than silently giving wr
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,9 +56,12 @@ def _session(path: Path, threads: int):
     opts.inter_op_num_threads = 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    opts.log_severity_level = 3
+    # Fatal only: a graph that fails is an exception turned into one line; its log lines would break that line.
+    opts.log_severity_level = 4
     try:
-        return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+        # onnxruntime prints its provider fallback notice to stdout (which may be locate's JSON) for a bad file
+        with contextlib.redirect_stdout(io.StringIO()):
+            return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
     except Exception as exc:
         raise InputError(f"{path}: not a loadable ONNX model ({exc.__class__.__name__})") from None
 
