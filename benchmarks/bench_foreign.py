@@ -114,6 +114,21 @@ def _recipe(w: ForeignWorld, queries: int) -> dict:
     return {**asdict(w), "queries": queries, "simulator_sha256": sim.hexdigest()}
 
 
+def _engine_sha256() -> str:
+    """The source a database is made by (everything but the simulator, and the shipped model): a change to it
+    rebuilds the cached databases, since their calibration is part of what is measured."""
+    import hashlib
+
+    import threedeg
+
+    pkg = Path(threedeg.__file__).parent
+    h = hashlib.sha256()
+    for f in [*sorted(pkg.rglob("*.py")), pkg / "data" / "models" / "default" / "config.json"]:
+        if "sim" not in f.relative_to(pkg).parts[:1]:
+            h.update(str(f.relative_to(pkg)).encode() + f.read_bytes())
+    return h.hexdigest()
+
+
 def prepare(w: ForeignWorld, work: Path, data: Path, queries: int, log) -> tuple[Path, Path, float, float] | str:
     """The world's sequence and database (made, or reused when the recipe matches); a reason string to skip."""
     from threedeg.sim import simulate_sequence
@@ -124,10 +139,18 @@ def prepare(w: ForeignWorld, work: Path, data: Path, queries: int, log) -> tuple
     seq, db = folder / "seq", folder / "db"
     recipe = _recipe(w, queries)
     stamp = folder / "recipe.json"
-    if stamp.exists() and json.loads(stamp.read_text()) == recipe and (seq / "meta.json").exists() \
-            and (db / "database.json").exists():
+    engine, engine_stamp = _engine_sha256(), folder / "engine.sha256"
+    if stamp.exists() and json.loads(stamp.read_text()) == recipe and (seq / "meta.json").exists():
         times = json.loads((folder / "times.json").read_text())
-        return seq, db, times["simulate_s"], times["build_s"]
+        if (db / "database.json").exists() and engine_stamp.exists() and engine_stamp.read_text() == engine:
+            return seq, db, times["simulate_s"], times["build_s"]
+        build_s = _build_db(w, seq, db, log)
+        if isinstance(build_s, str):
+            return build_s
+        times["build_s"] = build_s
+        (folder / "times.json").write_text(json.dumps(times))
+        engine_stamp.write_text(engine)
+        return seq, db, times["simulate_s"], build_s
     if w.geometry in WORLD_PRESETS:
         source: str | Path = w.geometry
     else:
@@ -143,6 +166,17 @@ def prepare(w: ForeignWorld, work: Path, data: Path, queries: int, log) -> tuple
                       scale=w.scale, up_axis=w.up_axis, queries=queries, map_style=style,
                       query_offset_m=w.query_offset_m)
     sim_s = time.perf_counter() - t0
+    build_s = _build_db(w, seq, db, log)
+    if isinstance(build_s, str):
+        return build_s
+    (folder / "times.json").write_text(json.dumps({"simulate_s": sim_s, "build_s": build_s}))
+    stamp.write_text(json.dumps(recipe))
+    engine_stamp.write_text(engine)
+    return seq, db, sim_s, build_s
+
+
+def _build_db(w: ForeignWorld, seq: Path, db: Path, log) -> float | str:
+    """``threedeg build-db`` as a user runs it; its wall time, or why it failed."""
     log(f"{w.name}: build-db")
     t0 = time.perf_counter()
     cmd = [sys.executable, "-m", "threedeg.cli", "build-db", "--map", str(seq / "map.pcd"), "--trajectory",
@@ -150,10 +184,7 @@ def prepare(w: ForeignWorld, work: Path, data: Path, queries: int, log) -> tuple
     run = subprocess.run(cmd, capture_output=True, text=True)
     if run.returncode != 0:
         return f"build-db failed: {run.stderr.strip()[-300:]}"
-    build_s = time.perf_counter() - t0
-    (folder / "times.json").write_text(json.dumps({"simulate_s": sim_s, "build_s": build_s}))
-    stamp.write_text(json.dumps(recipe))
-    return seq, db, sim_s, build_s
+    return time.perf_counter() - t0
 
 
 def score(w: ForeignWorld, seq_dir: Path, db_dir: Path, log) -> dict:
@@ -223,12 +254,31 @@ def score(w: ForeignWorld, seq_dir: Path, db_dir: Path, log) -> dict:
     }
     if "drift" in style:
         out["drift"] = style["drift"]
+    cal = db.calibration
+    out["calibration"] = {"gate": cal.gate, "max_rmse_m": cal.max_rmse_m, "min_lambda": cal.min_lambda,
+                          "samples": list(cal.samples)}
     if conf and all(c is not None for c, _ in conf):
         hi = [g for c, g in conf if c >= 0.9]
         out["confident_answers"] = {"at_0.9": len(hi), "right": int(sum(hi))}
+        out["reliability"] = reliability(conf)
     log(f"{w.name}: success {out['success']}, wrong {out['wrong']}, recall@10 {out['recall_at_10']}, "
         f"{out['median_ms']} / {out['p95_ms']} ms")
     return out
+
+
+CONFIDENCE_BINS = (0.0, 0.5, 0.8, 0.9, 0.95, 1.0000001)
+
+
+def reliability(conf: list[tuple[float, bool]]) -> list[dict]:
+    """Answers by confidence bin: how many, and the share of them that were right (a calibrated confidence
+    has right shares at or above the bin's lower edge)."""
+    rows = []
+    for lo, hi in itertools.pairwise(CONFIDENCE_BINS):
+        sel = [g for c, g in conf if lo <= c < hi]
+        if sel:
+            rows.append({"confidence": f"{lo:g}-{min(hi, 1.0):g}", "answers": len(sel),
+                         "right": round(sum(sel) / len(sel), 4)})
+    return rows
 
 
 def _summary(rows: list[dict]) -> dict:
@@ -239,7 +289,17 @@ def _summary(rows: list[dict]) -> dict:
             "mean_success": round(float(np.mean([r["success"] for r in rows])), 4),
             "max_wrong_rate": max(r["wrong_rate"] for r in rows),
             "min_recall_at_10": min(r["recall_at_10"] for r in rows),
-            "max_median_ms": max(r["median_ms"] for r in rows), "max_p95_ms": max(r["p95_ms"] for r in rows)}
+            "max_median_ms": max(r["median_ms"] for r in rows), "max_p95_ms": max(r["p95_ms"] for r in rows),
+            "reliability": _pooled_reliability(rows)}
+
+
+def _pooled_reliability(rows: list[dict]) -> list[dict]:
+    pooled: dict[str, list[float]] = {}
+    for r in rows:
+        for b in r.get("reliability", []):
+            n, right = pooled.setdefault(b["confidence"], [0, 0.0])
+            pooled[b["confidence"]] = [n + b["answers"], right + b["right"] * b["answers"]]
+    return [{"confidence": k, "answers": n, "right": round(right / n, 4)} for k, (n, right) in pooled.items()]
 
 
 def _commit() -> str | None:

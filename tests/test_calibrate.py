@@ -47,6 +47,7 @@ def test_calibration_round_trips_and_is_used(calibrated):
     reloc = Relocalizer(loaded)
     assert reloc.verification.min_fitness == db.calibration.gate
     assert reloc.verification.max_rmse_m == db.calibration.max_rmse_m
+    assert reloc.verification.min_lambda == db.calibration.min_lambda
     # a gate in the settings wins over the map's
     strict = Settings().replace(verification={"min_fitness": 0.99})
     assert Relocalizer(loaded, strict).verification.min_fitness == 0.99
@@ -76,6 +77,7 @@ def test_a_located_scan_reports_a_calibrated_confidence(calibrated, tmp_path, ca
     (lambda h: h["calibration"].update(samples=[3]), "calibration"),
     (lambda h: h["calibration"].update(max_rmse_m=-1), "calibration"),
     (lambda h: h["calibration"].pop("max_rmse_m"), "calibration"),
+    (lambda h: h["calibration"].update(min_lambda=0.5), "calibration"),
 ])
 def test_an_uncalibrated_or_tampered_calibration_is_refused(calibrated, tmp_path, edit, message):
     import shutil
@@ -118,6 +120,15 @@ def test_fit_puts_the_gate_above_the_wrong_fits_within_bounds():
     alias = fit_calibration(FitnessSamples(right, (np.array(wrong) + 0.4).tolist()), settings)
     assert alias.gate == cfg.max_gate
     assert fit_calibration(FitnessSamples(right, wrong, [0.01] * 60), settings).max_rmse_m == 0.05  # never below
+    # the degeneracy bound follows a long drift's weakly constrained right poses, never down to a featureless
+    # corridor's (λ_min ≤ 0.021) nor above the default
+    lam = rng.uniform(0.035, 0.2, 60).tolist()
+    drift = fit_calibration(FitnessSamples(right, wrong, rmse, lam), settings)
+    assert drift.min_lambda == pytest.approx(cfg.lambda_factor * np.quantile(lam, cfg.lambda_quantile), abs=1e-4)
+    assert cfg.lambda_floor <= drift.min_lambda < 0.05
+    corridor = fit_calibration(FitnessSamples(right, wrong, rmse, rng.uniform(0.005, 0.02, 60).tolist()), settings)
+    assert corridor.min_lambda == cfg.lambda_floor
+    assert fit_calibration(FitnessSamples(right, wrong, rmse, [0.2] * 60), settings).min_lambda == 0.05
     few = fit_calibration(FitnessSamples(right[:2], wrong), settings)  # too few right views: the defaults
     assert few.gate == settings.verification.fallback_min_fitness and few.samples == (2, len(wrong))
     assert FitnessCalibration.from_dict(json.loads(json.dumps(cal.to_dict()))) == cal

@@ -38,6 +38,7 @@ class FitnessSamples:
     right: list[float]
     wrong: list[float]
     right_rmse: list[float] = field(default_factory=list)
+    right_lambda: list[float] = field(default_factory=list)
 
 
 def corrupt_view(view: np.ndarray, rng: np.random.Generator, cfg: CalibrationConfig) -> np.ndarray:
@@ -75,6 +76,7 @@ def sample_fitness(db: PlaceDatabase, map_points: np.ndarray, settings: Settings
         if dt <= cfg.right_m and dr <= cfg.right_deg:
             samples.right.append(right.fitness)
             samples.right_rmse.append(right.verification.rmse)
+            samples.right_lambda.append(right.verification.lambda_min)
         samples.wrong.extend(_wrong_fitness(reloc, obs, scan, truth, cfg, settings))
     return samples
 
@@ -110,8 +112,8 @@ def fit_calibration(samples: FitnessSamples, settings: Settings) -> FitnessCalib
         # said so by the samples it records (build-db prints a note).
         gate, ver = settings.verification.fallback_min_fitness, settings.verification
         slope, offset = _logistic(right, wrong, gate)
-        return FitnessCalibration(gate, ver.fallback_max_rmse_m, round(slope, 4), round(offset, 4), (), (),
-                                  (len(right), len(wrong)))
+        return FitnessCalibration(gate, ver.fallback_max_rmse_m, ver.fallback_min_lambda, round(slope, 4),
+                                  round(offset, 4), (), (), (len(right), len(wrong)))
     # Just above the wrong poses' fit, and no lower than a right pose's fit on this map allows.
     gate = float(np.quantile(right, cfg.right_quantile)) - cfg.right_margin
     if len(wrong):
@@ -122,10 +124,17 @@ def fit_calibration(samples: FitnessSamples, settings: Settings) -> FitnessCalib
     max_rmse = settings.verification.fallback_max_rmse_m
     if len(rmse):
         max_rmse = max(max_rmse, float(np.quantile(rmse, cfg.rmse_quantile)) * cfg.rmse_factor)
+    # A long drift's right poses are weakly constrained along it: the bound follows them, never down to what
+    # a featureless corridor gives, nor above the default.
+    lam = np.asarray(samples.right_lambda, float)
+    min_lambda = settings.verification.fallback_min_lambda
+    if len(lam):
+        min_lambda = float(np.clip(np.quantile(lam, cfg.lambda_quantile) * cfg.lambda_factor, cfg.lambda_floor,
+                                   min_lambda))
     slope, offset = _logistic(right, wrong, gate)
     pct = lambda x: tuple(round(float(v), 4) for v in np.percentile(x, PERCENTILES)) if len(x) else ()  # noqa: E731
-    return FitnessCalibration(round(gate, 4), round(max_rmse, 4), round(slope, 4), round(offset, 4), pct(right),
-                              pct(wrong), (len(right), len(wrong)))
+    return FitnessCalibration(round(gate, 4), round(max_rmse, 4), round(min_lambda, 4), round(slope, 4),
+                              round(offset, 4), pct(right), pct(wrong), (len(right), len(wrong)))
 
 
 def calibrate(db: PlaceDatabase, map_points: np.ndarray, settings: Settings | None = None,

@@ -96,6 +96,9 @@ class CalibrationConfig:
     right_margin: float = 0.05  # …less this
     rmse_quantile: float = 0.95  # the residual bound: this quantile of the right poses' residuals…
     rmse_factor: float = 1.25  # …times this (never below verification.fallback_max_rmse_m)
+    lambda_quantile: float = 0.05  # the degeneracy bound: this quantile of the right poses' λ_min…
+    lambda_factor: float = 0.8  # …times this, within [lambda_floor, verification.fallback_min_lambda]
+    lambda_floor: float = 0.025  # a featureless straight corridor's poses have λ_min ≤ 0.021
     min_gate: float = 0.6  # never trust a pose with fewer inliers than this, whatever the map
     max_gate: float = 0.95  # a map whose wrong poses fit better than this is left to the rival search
     min_samples: int = 5  # right poses needed for a calibration

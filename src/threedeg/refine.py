@@ -79,20 +79,23 @@ class VerificationConfig:
     fallback_min_fitness: float = 0.93
     fallback_max_rmse_m: float = 0.05
     # λ_min of (1/N) Σ n nᵀ over the inliers' map normals (Gelfand et al. 3DIM 2003; Zhang et al. ICRA 2016):
-    # ≈ 0 along a direction no surface constrains, e.g. the axis of a featureless corridor.
-    min_lambda: float = 0.05
+    # ≈ 0 along a direction no surface constrains, e.g. the axis of a featureless corridor. None: the
+    # database's calibrated bound (a long drift's right poses are weakly constrained along it).
+    min_lambda: float | None = None
+    fallback_min_lambda: float = 0.05
     min_scan_points: int = 100
 
     def resolved(self, calibration: FitnessCalibration | None = None) -> VerificationConfig:
         """The bounds in force: this config's where set, else the calibration's, else the fallbacks."""
         from dataclasses import replace
 
-        fitness, rmse = self.min_fitness, self.max_rmse_m
-        if fitness is None:
-            fitness = calibration.gate if calibration is not None else self.fallback_min_fitness
-        if rmse is None:
-            rmse = calibration.max_rmse_m if calibration is not None else self.fallback_max_rmse_m
-        return replace(self, min_fitness=float(fitness), max_rmse_m=float(rmse))
+        def pick(mine, calibrated, fallback) -> float:
+            return float(mine if mine is not None else calibrated if calibration is not None else fallback)
+
+        cal = calibration
+        return replace(self, min_fitness=pick(self.min_fitness, cal and cal.gate, self.fallback_min_fitness),
+                       max_rmse_m=pick(self.max_rmse_m, cal and cal.max_rmse_m, self.fallback_max_rmse_m),
+                       min_lambda=pick(self.min_lambda, cal and cal.min_lambda, self.fallback_min_lambda))
 
 
 @dataclass(frozen=True)
@@ -360,7 +363,8 @@ def verify(prepared: PreparedMap, scan: PreparedScan, pose: np.ndarray,
     """The accept/reject test of a pose: enough of the scan lies on the map's surfaces (inlier fraction),
     closely (point-to-plane RMS), and those surfaces constrain the translation in every direction
     (λ_min of the inliers' normal matrix): a featureless corridor fits anywhere along its axis."""
-    config = config.resolved() if config.min_fitness is None or config.max_rmse_m is None else config
+    if config.min_fitness is None or config.max_rmse_m is None or config.min_lambda is None:
+        config = config.resolved()
     pts = scan.points
     if len(pts) < config.min_scan_points:
         return Verification(0.0, float("inf"), False, reason="too-few-points")
@@ -455,6 +459,7 @@ class FitnessCalibration:
 
     gate: float  # inlier fraction a pose needs on this map
     max_rmse_m: float  # …and the largest RMS point-to-plane distance of its inliers
+    min_lambda: float  # …and the least λ_min (degeneracy) of its matched surfaces
     slope: float  # P(right | f) = 1 / (1 + exp(-(slope · f + offset)))
     offset: float
     right: tuple[float, ...] = ()  # 5/25/50/75/95th percentiles of the right poses' fitness
@@ -471,28 +476,32 @@ class FitnessCalibration:
         return self.p_right(fitness) * (1.0 - self.p_right(rival_fitness))
 
     def to_dict(self) -> dict:
-        return {"gate": self.gate, "max_rmse_m": self.max_rmse_m, "slope": self.slope, "offset": self.offset,
+        return {"gate": self.gate, "max_rmse_m": self.max_rmse_m, "min_lambda": self.min_lambda,
+                "slope": self.slope, "offset": self.offset,
                 "right": list(self.right), "wrong": list(self.wrong), "samples": list(self.samples)}
 
     @classmethod
     def from_dict(cls, d) -> FitnessCalibration:
         """ValueError/TypeError for anything but finite numbers in range (the caller names the file)."""
-        keys = {"gate", "max_rmse_m", "slope", "offset", "right", "wrong", "samples"}
+        keys = {"gate", "max_rmse_m", "min_lambda", "slope", "offset", "right", "wrong", "samples"}
         if not isinstance(d, dict) or set(d) != keys:
             raise ValueError(f"'calibration' must hold {', '.join(sorted(keys))}")
         if not isinstance(d["right"], list) or not isinstance(d["wrong"], list):
             raise ValueError("calibration percentiles must be lists")
-        nums = [d["gate"], d["max_rmse_m"], d["slope"], d["offset"], *d["right"], *d["wrong"]]
+        nums = [d["gate"], d["max_rmse_m"], d["min_lambda"], d["slope"], d["offset"], *d["right"], *d["wrong"]]
         if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in nums):
             raise ValueError("calibration values must be finite numbers")
         if not 0.0 < d["gate"] <= 1.0:
             raise ValueError(f"calibration gate {d['gate']} is not an inlier fraction in (0, 1]")
         if not 0.0 < d["max_rmse_m"] <= 1.0:
             raise ValueError(f"calibration max_rmse_m {d['max_rmse_m']} is not a residual in metres")
+        if not 0.0 < d["min_lambda"] <= 1.0 / 3.0:
+            raise ValueError(f"calibration min_lambda {d['min_lambda']} is not in (0, 1/3]")
         samples = d["samples"]
         if (not isinstance(samples, list) or len(samples) != 2
                 or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in samples)):
             raise ValueError("calibration samples must be two counts")
-        return cls(float(d["gate"]), float(d["max_rmse_m"]), float(d["slope"]), float(d["offset"]),
+        return cls(float(d["gate"]), float(d["max_rmse_m"]), float(d["min_lambda"]), float(d["slope"]),
+                   float(d["offset"]),
                    tuple(map(float, d["right"])),
                    tuple(map(float, d["wrong"])), (samples[0], samples[1]))
