@@ -29,6 +29,7 @@ from threedeg.config import Settings
 from threedeg.database import PlaceDatabase, floor_height
 from threedeg.errors import InputError
 from threedeg.geometry import pose_to_tum, wrap_angle, yaw_of, yaw_poses
+from threedeg.labels import CLASSES
 from threedeg.model.yaw import (
     consensus_correlation,
     correlation_from_spectra,
@@ -260,7 +261,7 @@ class Relocalizer:
         self.prepared.prepare_voxelmaps()
         self.prepared.near_grid(self.search.prescore_m)
         self._prepare_yaw_spectra()
-        self.class_names = tuple(getattr(db.model, "classes", ("straight", "junction", "turn")))
+        self.class_names = tuple(getattr(db.model, "classes", CLASSES))
 
     def _prepare_yaw_spectra(self) -> None:
         # The correlation yaw (3deg-eq) of a query against its pool needs each place's feature spectrum:
