@@ -142,3 +142,15 @@ def test_a_corrupted_view_differs_from_the_map_as_configured():
     kept = round(0.8 * len(view))
     assert abs(len(out) - kept * 1.05) < 0.03 * len(view)
     assert np.linalg.norm(out, axis=1).max() <= np.linalg.norm(view, axis=1).max() + 0.2
+
+
+def test_a_pose_the_calibration_doubts_is_not_an_answer(calibrated):
+    """Past every bound but under verification.min_confidence: "uncertain", not localized, and says why."""
+    from threedeg.relocalize import Relocalizer, format_result
+
+    _, seq, db = calibrated
+    sure = Relocalizer(db).locate(seq.scan(1).xyz)
+    assert sure.success and sure.confidence >= 0.8
+    doubtful = Relocalizer(db, Settings().replace(verification={"min_confidence": 1.01})).locate(seq.scan(1).xyz)
+    assert not doubtful.success and doubtful.reason == "uncertain" and doubtful.pose is None
+    assert doubtful.confidence == pytest.approx(sure.confidence) and "confidence" in format_result(doubtful)

@@ -84,6 +84,7 @@ class VerificationConfig:
     min_lambda: float | None = None
     fallback_min_lambda: float = 0.05
     min_scan_points: int = 100
+    min_confidence: float = 0.8  # a pose whose calibrated confidence is lower is not an answer ("uncertain")
 
     def resolved(self, calibration: FitnessCalibration | None = None) -> VerificationConfig:
         """The bounds in force: this config's where set, else the calibration's, else the fallbacks."""

@@ -161,7 +161,8 @@ class RelocalizationResult:
     # Why it is not localized (None when it is): "no-seed" (no hypothesis brought the scan near the map),
     # "ambiguous" (two verified poses far apart fit alike), or the rejection of the best-fitting
     # registered pose: "low-fitness", "high-rmse", "degenerate" (refine.REJECTIONS), "slid" (moved more
-    # than search.max_shift_m from its place).
+    # than search.max_shift_m from its place), "uncertain" (its calibrated confidence is under
+    # verification.min_confidence).
     reason: str | None = None
     rejected: Verification | None = None  # the verification of that best rejected pose
     rejections: dict = field(default_factory=dict)  # reason → count over all registrations
@@ -189,6 +190,9 @@ class RelocalizationResult:
             return f"best fitness {v.fitness:.2f} too low"
         if self.reason == "high-rmse":
             return f"best pose's residual {v.rmse:.3f} m too high"
+        if self.reason == "uncertain":
+            return (f"best pose fits {v.fitness:.2f} (margin {self.margin:.2f} over the best rival), confidence "
+                    f"{self.confidence:.2f} too low for this map")
         return f"best pose {self.reason}"
 
     def to_json(self) -> dict:
@@ -535,9 +539,15 @@ class Relocalizer:
         rival = best_rival(trail, best, self.rivals)
         rival_fitness = None if rival is None else rival.fitness
         confidence = None if self.calibration is None else self.calibration.confidence(best.fitness, rival_fitness)
+        margin = best.fitness - (rival_fitness or 0.0)
+        if confidence is not None and confidence < self.verification.min_confidence:
+            # It passed every bound, but this map's calibration says a pose that fits so would often be wrong.
+            counts["uncertain"] = counts.get("uncertain", 0) + 1
+            return RelocalizationResult(False, reason="uncertain", rejected=best.verification, confidence=confidence,
+                                        margin=margin, **common)
         return RelocalizationResult(True, pose=best.pose, place=int(self.db.place_ids[best.hypothesis.row]),
                                     fitness=best.fitness, rmse=best.verification.rmse, confidence=confidence,
-                                    margin=best.fitness - (rival_fitness or 0.0), **common)
+                                    margin=margin, **common)
 
 
 # ------------------------------------------------------------------------------------ 4. decide
