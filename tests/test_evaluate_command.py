@@ -51,6 +51,11 @@ def test_json_has_the_design_fields(setup, capsys):
     report = root / "report"
     for name in ("index.md", "map_topdown.png", "latency.png"):
         assert (report / name).stat().st_size > 0
+    from threedeg.config import Settings
+
+    recorded = json.loads((report / "summary.json").read_text())
+    assert [Settings.from_dict(s["settings"]) for s in recorded.values()] == [Settings()]  # what it ran with
+    assert out["settings"] == Settings().to_dict()
     if out["recall_queries"]:
         assert (report / "recall_at_k.png").exists()
 

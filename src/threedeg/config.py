@@ -129,7 +129,8 @@ class Settings:
         return dataclasses.replace(self, **changed)
 
     def to_dict(self) -> dict:
-        return to_plain(self)
+        """Plain values that JSON can hold (an infinite range is the string "inf"; from_dict reads it back)."""
+        return to_plain(self, json_safe=True)
 
     @classmethod
     def from_dict(cls, data, source: str = "config") -> Settings:
@@ -141,12 +142,14 @@ class Settings:
 
 
 # ------------------------------------------------------------------------------------- plain ⇄ typed
-def to_plain(obj):
-    """A dataclass as nested dicts, lists and numbers (inf as the string ".inf" is YAML's own spelling)."""
+def to_plain(obj, json_safe: bool = False):
+    """A dataclass as nested dicts, lists and numbers; ``json_safe``: infinities as "inf" / "-inf" strings."""
     if dataclasses.is_dataclass(obj):
-        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        return {f.name: to_plain(getattr(obj, f.name), json_safe) for f in dataclasses.fields(obj)}
     if isinstance(obj, (tuple, list)):
-        return [to_plain(v) for v in obj]
+        return [to_plain(v, json_safe) for v in obj]
+    if json_safe and isinstance(obj, float) and math.isinf(obj):
+        return "inf" if obj > 0 else "-inf"
     return obj
 
 
@@ -205,8 +208,8 @@ def _coerce(tp, value, where: str):
             raise _SettingError(f"{where}: expected an integer, got {value!r}")
         return value
     if tp is float:
-        if isinstance(value, str) and value.strip().lower() in (".inf", "inf", "+.inf"):
-            return math.inf
+        if isinstance(value, str) and value.strip().lower() in (".inf", "inf", "+.inf", "-.inf", "-inf"):
+            return -math.inf if value.strip().startswith("-") else math.inf
         if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
             raise _SettingError(f"{where}: expected a number, got {value!r}")
         return float(value)
@@ -222,7 +225,7 @@ def dump_yaml(settings: Settings) -> str:
     import yaml
 
     header = "# threedeg settings (threedeg config): every key is optional; docs/tuning.md says why each default\n"
-    return header + yaml.safe_dump(settings.to_dict(), sort_keys=False, default_flow_style=False, width=100)
+    return header + yaml.safe_dump(to_plain(settings), sort_keys=False, default_flow_style=False, width=100)
 
 
 def load_settings(path: str | Path | None) -> Settings:

@@ -14,6 +14,7 @@ leaves a half-written report.
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -193,6 +194,8 @@ def write_report(out_dir: str | Path, runs, summaries: dict[str, dict], place_po
         if notes:
             lines += ["## Skipped", ""] + [f"- {s}" for s in notes] + [""]
         (tmp / "index.md").write_text("\n".join(lines))
+        # The figures as numbers, with the settings each run used: a report can be reproduced from itself.
+        (tmp / "summary.json").write_text(json.dumps(summaries, indent=2, default=float) + "\n")
         write_marker(tmp, "report")
     return out_dir
 
