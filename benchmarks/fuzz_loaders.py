@@ -153,7 +153,8 @@ def crafted_graphs(rows: int, cols: int, q_dim: int, classes: int) -> dict[str, 
         "cls-above-one": graph("cls", [out("q", ["batch", q_dim])], [out("probs", ["batch", classes])],
                                [helper.make_node("MatMul", ["q", "m"], ["p0"]),
                                 helper.make_node("Add", ["p0", "c"], ["probs"])],
-                               [("m", np.zeros((q_dim, classes), np.float32)), ("c", np.full(classes, 3.0, np.float32))]),
+                               [("m", np.zeros((q_dim, classes), np.float32)),
+                                ("c", np.full(classes, 3.0, np.float32))]),
         "not-a-model": onnx.helper.make_tensor("t", f, [1], [1.0]).SerializeToString(),
     }
 
@@ -163,10 +164,10 @@ def _json_paths(obj, prefix=()):
     yield prefix
     if isinstance(obj, dict):
         for k, v in obj.items():
-            yield from _json_paths(v, prefix + (k,))
+            yield from _json_paths(v, (*prefix, k))
     elif isinstance(obj, list):
         for i, v in enumerate(obj[:8]):
-            yield from _json_paths(v, prefix + (i,))
+            yield from _json_paths(v, (*prefix, i))
 
 
 def _get(obj, path):
@@ -241,7 +242,7 @@ def mutate_array(arr: np.ndarray, rng: random.Random, name: str) -> tuple[np.nda
         return np.ascontiguousarray(a[..., :k]), f"{name} cut to {k} in its last axis"
     if op == "widen-last" and a.ndim >= 2:
         k = rng.choice([1, 2, 7])
-        return np.concatenate([a, np.zeros(a.shape[:-1] + (k,), a.dtype)], axis=-1), f"{name} +{k} in last axis"
+        return np.concatenate([a, np.zeros((*a.shape[:-1], k), a.dtype)], axis=-1), f"{name} +{k} in last axis"
     if op == "fewer-rows" and len(a):
         k = rng.randrange(len(a))
         return a[:k].copy(), f"{name} cut to {k} rows"

@@ -78,6 +78,7 @@ def test_a_located_scan_reports_a_calibrated_confidence(calibrated, tmp_path, ca
     (lambda h: h["calibration"].update(max_rmse_m=-1), "calibration"),
     (lambda h: h["calibration"].pop("max_rmse_m"), "calibration"),
     (lambda h: h["calibration"].update(min_lambda=0.5), "calibration"),
+    (lambda h: h["calibration"]["right"].__setitem__(2, -90.5), "calibration"),
 ])
 def test_an_uncalibrated_or_tampered_calibration_is_refused(calibrated, tmp_path, edit, message):
     import shutil

@@ -496,6 +496,8 @@ class FitnessCalibration:
             raise ValueError(f"calibration gate {d['gate']} is not an inlier fraction in (0, 1]")
         if not 0.0 < d["max_rmse_m"] <= 1.0:
             raise ValueError(f"calibration max_rmse_m {d['max_rmse_m']} is not a residual in metres")
+        if not all(0.0 <= v <= 1.0 for v in [*d["right"], *d["wrong"]]):
+            raise ValueError("calibration percentiles must be inlier fractions in [0, 1]")
         if not 0.0 < d["min_lambda"] <= 1.0 / 3.0:
             raise ValueError(f"calibration min_lambda {d['min_lambda']} is not in (0, 1/3]")
         samples = d["samples"]
