@@ -177,11 +177,17 @@ def main() -> None:
     ap.add_argument("--paper-queries", type=int, default=100, help="scans for the paper-settings run (0: all)")
     ap.add_argument("--seeded-queries", type=int, default=60, help="scans for the refinement-only comparison")
     ap.add_argument("--rebuild", action="store_true", help="rebuild the database even when it is cached")
-    ap.add_argument("--phase", choices=["build", "locate", "seeded"], help=argparse.SUPPRESS)
+    ap.add_argument("--phase", choices=["simulate", "build", "locate", "seeded"], help=argparse.SUPPRESS)
     ap.add_argument("--refiner", default="engine", help=argparse.SUPPRESS)
     a = ap.parse_args()
     seq_dir = a.work / f"{a.world}-{a.seed}" / "sequence"
     db_dir = a.work / f"{a.world}-{a.seed}" / "database"
+    if a.phase == "simulate":
+        from threedeg.sim import simulate_sequence
+
+        simulate_sequence(a.world, seq_dir, seed=a.seed)
+        print(json.dumps({"simulated": str(seq_dir)}))
+        return
     if a.phase == "build":
         print(json.dumps(phase_build(seq_dir, db_dir, a.threads)))
         return
@@ -192,14 +198,14 @@ def main() -> None:
         print(json.dumps(phase_locate(seq_dir, db_dir, a.threads, a.top_k, a.refiner, a.queries)))
         return
 
-    if not (seq_dir / "scans.tum").exists():
-        from threedeg.sim import simulate_sequence
-
-        t = time.perf_counter()
-        simulate_sequence(a.world, seq_dir, seed=a.seed)
-        print(f"simulated {a.world} (seed {a.seed}) in {time.perf_counter() - t:.1f} s", file=sys.stderr)
     common = ["--world", a.world, "--seed", str(a.seed), "--work", str(a.work), "--threads", str(a.threads),
               "--top-k", str(a.top_k)]
+    if not (seq_dir / "scans.tum").exists():
+        # In a child too: Linux keeps a process's peak RSS across fork and exec, so a world simulated here
+        # would be counted in every phase's peak.
+        t = time.perf_counter()
+        _sub(["--phase", "simulate", *common])
+        print(f"simulated {a.world} (seed {a.seed}) in {time.perf_counter() - t:.1f} s", file=sys.stderr)
     cached = db_dir.parent / "build.json"
     fresh = a.rebuild or not (db_dir / "database.json").exists() or not cached.exists()
     build = _sub(["--phase", "build", *common]) if fresh else json.loads(cached.read_text())
