@@ -104,7 +104,7 @@ def _wrong_fitness(reloc: Relocalizer, obs, scan, truth: np.ndarray, cfg: Calibr
 
 
 def fit_calibration(samples: FitnessSamples, settings: Settings) -> FitnessCalibration:
-    """The gate just above the wrong poses' fitness (within the configured bounds) and P(right | fitness)."""
+    """The bounds a pose needs on this map (fitness gate, residual, degeneracy) and P(right | fitness)."""
     cfg = settings.calibration
     right, wrong = np.asarray(samples.right, float), np.asarray(samples.wrong, float)
     if len(right) < cfg.min_samples:
@@ -132,9 +132,12 @@ def fit_calibration(samples: FitnessSamples, settings: Settings) -> FitnessCalib
         min_lambda = float(np.clip(np.quantile(lam, cfg.lambda_quantile) * cfg.lambda_factor, cfg.lambda_floor,
                                    min_lambda))
     slope, offset = _logistic(right, wrong, gate)
-    pct = lambda x: tuple(round(float(v), 4) for v in np.percentile(x, PERCENTILES)) if len(x) else ()  # noqa: E731
     return FitnessCalibration(round(gate, 4), round(max_rmse, 4), round(min_lambda, 4), round(slope, 4),
-                              round(offset, 4), pct(right), pct(wrong), (len(right), len(wrong)))
+                              round(offset, 4), _percentiles(right), _percentiles(wrong), (len(right), len(wrong)))
+
+
+def _percentiles(x: np.ndarray) -> tuple[float, ...]:
+    return tuple(round(float(v), 4) for v in np.percentile(x, PERCENTILES)) if len(x) else ()
 
 
 def calibrate(db: PlaceDatabase, map_points: np.ndarray, settings: Settings | None = None,
