@@ -108,8 +108,11 @@ def rotation_error_deg(T_a: np.ndarray, T_b: np.ndarray):
     Ra = np.asarray(T_a, float)[..., :3, :3]
     Rb = np.asarray(T_b, float)[..., :3, :3]
     R = np.swapaxes(Ra, -1, -2) @ Rb
-    ang = np.degrees(Rotation.from_matrix(R.reshape(-1, 3, 3)).magnitude())
-    return float(ang[0]) if R.ndim == 2 else ang.reshape(R.shape[:-2])
+    # atan2(2 sin θ, 2 cos θ) from the skew part and the trace: exact near 0° and 180° alike (arccos of the trace
+    # alone is not), and ~50× cheaper than going through scipy's Rotation in the search's inner loop.
+    w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    ang = np.degrees(np.arctan2(np.linalg.norm(w, axis=-1), np.trace(R, axis1=-2, axis2=-1) - 1.0))
+    return float(ang) if R.ndim == 2 else ang
 
 
 def translation_error(T_a: np.ndarray, T_b: np.ndarray):
