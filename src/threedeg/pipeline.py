@@ -47,7 +47,7 @@ def cmd_build_db(map: Path, trajectory: Path, out: Path, model: Path | None = No
         settings = settings.replace(build={"spacing_m": spacing})
     if settings.build.spacing_m < 0:
         raise InputError(f"--spacing must be ≥ 0, not {settings.build.spacing_m}")
-    cloud = read_points(map)
+    points = read_points(map).xyz  # the map's other fields are not needed: let them go before the build
     traj = read_trajectory(trajectory)
     mdl = load_model(model)
     t0 = time.perf_counter()
@@ -62,7 +62,7 @@ def cmd_build_db(map: Path, trajectory: Path, out: Path, model: Path | None = No
         def progress(done, total):
             bar.update(task, completed=done, total=total)
     try:
-        db = build_database(cloud.xyz, traj, mdl, lidar, settings, progress=progress)
+        db = build_database(points, traj, mdl, lidar, settings, progress=progress)
     finally:
         if progress is not None:
             bar.stop()

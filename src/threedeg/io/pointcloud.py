@@ -105,7 +105,7 @@ def _split_fields(names: list[str], columns: dict[str, np.ndarray]) -> PointClou
     for axis in ("x", "y", "z"):
         if axis not in columns:
             raise InputError(f"no '{axis}' field (fields: {', '.join(names)})")
-    xyz = np.column_stack([columns["x"], columns["y"], columns["z"]]).astype(np.float32)
+    xyz = np.column_stack([columns["x"], columns["y"], columns["z"]]).astype(np.float32, copy=False)
     extra = {}
     for name in names:
         if name in ("x", "y", "z", "_"):
@@ -235,9 +235,9 @@ def _read_pcd(data: bytes) -> PointCloud:
     header, pos = _pcd_header(data)
     uniq, dtypes, counts, n_points = _pcd_layout(header)
     kind = header["DATA"][0].lower()
-    body = data[pos:]
+    body = memoryview(data)[pos:]  # a view: a slice of the bytes would copy a whole map once more
     if kind == "ascii":
-        cols = _pcd_ascii(body, uniq, dtypes, counts, n_points)
+        cols = _pcd_ascii(bytes(body), uniq, dtypes, counts, n_points)
     elif kind == "binary":
         cols = _pcd_binary(body, uniq, dtypes, n_points)
     elif kind == "binary_compressed":
