@@ -58,8 +58,8 @@ def sample_fitness(db: PlaceDatabase, map_points: np.ndarray, settings: Settings
     """Register corrupted map views from right and wrong seeds at sample places; their fitness values."""
     cfg = settings.calibration
     reloc = Relocalizer(db, settings)
-    partitioner = MapPartitioner(np.asarray(map_points, dtype=np.float32), db.lidar,
-                                 _single_worker(settings.partition))
+    partitioner = db.partitioner or MapPartitioner(np.asarray(map_points, dtype=np.float32), db.lidar,
+                                                   _single_worker(settings.partition))
     rng = np.random.default_rng(seed)
     rows = np.unique(np.linspace(0, len(db) - 1, min(cfg.places, len(db))).round().astype(int))
     samples = FitnessSamples([], [])

@@ -202,6 +202,9 @@ class PlaceDatabase:
         self.config = config
         self.index = PlaceIndex(q)
         self._prepared: PreparedMap | None = None
+        # The build's partitioner, kept for the calibration's views (a second one would double the build's
+        # peak memory); None for a loaded database, and dropped once calibrated.
+        self.partitioner: MapPartitioner | None = None
 
     def __len__(self) -> int:
         return len(self.poses)
@@ -241,16 +244,15 @@ class PlaceDatabase:
         poses = np.ascontiguousarray(trajectory.poses[keep], dtype=np.float64)
         _check_build_size(model, poses[:, :3, 3])
         _check_places_in_map(pts, poses[:, :3, 3], config.partition.radius_m)
+        # The registration map first: its voxel grid needs a float64 copy of the map and small_gicp's own,
+        # which beside the partitioner's cells would set the build's peak memory.
+        map_ds = np.ascontiguousarray(small_gicp.voxelgrid_sampling(
+            pts.astype(np.float64), config.refine.map_voxel_m, 1).points()[:, :3], dtype=np.float32)
         partitioner = MapPartitioner(pts, lidar, config.partition)
 
         def place(pose: np.ndarray):
             submap = partitioner.submap(pose)
             return model.image(submap), floor_height(submap)
-
-        def registration_map() -> np.ndarray:
-            # The registration map is stored thinned; covariances and the tree are rebuilt from it on load.
-            return np.ascontiguousarray(small_gicp.voxelgrid_sampling(
-                pts.astype(np.float64), config.refine.map_voxel_m, 1).points()[:, :3], dtype=np.float32)
 
         qs, ws, cls_probs, heights = [], [], [], []
         n, batch = len(poses), max(1, config.batch_size)
@@ -261,13 +263,10 @@ class PlaceDatabase:
         try:
             pending: deque = deque()
             submitted = 0
-            map_ds = None
             for start in range(0, n, batch):
                 while submitted < n and submitted < start + 3 * batch:
                     pending.append(pool.submit(place, poses[submitted]))
                     submitted += 1
-                if submitted == n and map_ds is None:
-                    map_ds = pool.submit(registration_map)  # behind the places: it overlaps the last describe
                 done = [pending.popleft().result() for _ in range(min(batch, n - start))]
                 heights.extend(h for _, h in done)
                 desc = model.describe(np.stack([im for im, _ in done]).astype(np.float32))
@@ -278,7 +277,6 @@ class PlaceDatabase:
                 if progress is not None:
                     progress(start + len(done), n)
             t_describe = time.perf_counter()
-            map_ds = map_ds.result()
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
         folder = model_folder(model)
@@ -292,6 +290,7 @@ class PlaceDatabase:
         db = cls(poses, keep.astype(np.int64), np.concatenate(qs), np.concatenate(ws),
                  np.concatenate(cls_probs) if cls_probs else None, map_ds, lidar, model, folder, meta, config,
                  np.asarray(heights, dtype=np.float32))
+        db.partitioner = partitioner
         return db
 
     # ------------------------------------------------------------------------------------- save/load

@@ -30,6 +30,7 @@ def build_database(map_points: np.ndarray, trajectory: Trajectory, model=None, l
                              progress=progress)
     t = time.perf_counter()
     db.calibration = calibrate(db, map_points, settings)
+    db.partitioner = None  # only the calibration needed it
     db.meta["build_seconds"]["calibrate"] = round(time.perf_counter() - t, 3)
     db.meta["settings"] = settings.to_dict()  # what it was built with, for the record
     return db
