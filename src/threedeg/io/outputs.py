@@ -290,8 +290,10 @@ def staged_dir(dest: Path, keep_subfolders: bool = False) -> Iterator[Path]:
     carries ``dest``'s sub-folders (a model's training checkpoints) over into the new folder."""
     dest = Path(dest)
     dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent))
-    _live.add(str(tmp))
+    # Made and registered with signals held: a SIGTERM between the two left the folder behind, unregistered.
+    with atomic.signals_deferred():
+        tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent))
+        _live.add(str(tmp))
     moved: list[str] = []
     try:
         yield tmp
@@ -319,8 +321,9 @@ def staged_file(dest: Path) -> Iterator[Path]:
     error or a signal. Its permissions follow the umask (mkstemp alone makes 0600)."""
     dest = Path(dest)
     dest.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(dir=dest.parent, prefix=f".{dest.name}.", suffix=".tmp")
-    _live.add(name)
+    with atomic.signals_deferred():  # as in staged_dir: never a temp that no cleanup knows of
+        fd, name = tempfile.mkstemp(dir=dest.parent, prefix=f".{dest.name}.", suffix=".tmp")
+        _live.add(name)
     try:
         try:
             os.fchmod(fd, file_mode())
