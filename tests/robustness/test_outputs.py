@@ -294,39 +294,31 @@ def test_each_kind_knows_its_own_earlier_output_and_no_other(tmp_path):
         check_output_dir(fifo, "database")
 
 
+SIGTERM_AFTER_MKTEMP = r"""
+import os, signal, sys, tempfile
+from pathlib import Path
+from threedeg.io import outputs
+outputs.install_signal_cleanup()
+name = "mkdtemp" if sys.argv[2] == "dir" else "mkstemp"
+made = getattr(tempfile, name)
+def made_then_signalled(*args, **kwargs):
+    out = made(*args, **kwargs)
+    os.kill(os.getpid(), signal.SIGTERM)
+    return out
+setattr(tempfile, name, made_then_signalled)
+staged = outputs.staged_dir if sys.argv[2] == "dir" else outputs.staged_file
+with staged(Path(sys.argv[1]) / "out"):
+    print("the block ran although SIGTERM came before it")
+"""
+
+
 @pytest.mark.parametrize("kind", ["dir", "file"])
-def test_a_sigterm_just_as_the_temporary_is_made_leaves_nothing(tmp_path, monkeypatch, kind):
+def test_a_sigterm_just_as_the_temporary_is_made_leaves_nothing(tmp_path, kind):
     """The signal lands right after mkdtemp/mkstemp returns (where the subprocess test above once caught a
-    temporary no cleanup knew of): it is held until the temporary is registered, then unwinds; what is
-    registered is removed at exit."""
-    import tempfile
-
-    from threedeg.io import outputs
-
-    if signal.getsignal(signal.SIGTERM) is not outputs._on_sigterm:
-        monkeypatch.setattr(outputs, "_installed", False)
-        previous = signal.signal(signal.SIGTERM, signal.SIG_DFL)
-        outputs.install_signal_cleanup()
-        monkeypatch.setattr(outputs, "_terminating", False)
-    else:
-        previous = None
-    name = "mkdtemp" if kind == "dir" else "mkstemp"
-    made = getattr(tempfile, name)
-
-    def made_then_signalled(*args, **kwargs):
-        out = made(*args, **kwargs)
-        os.kill(os.getpid(), signal.SIGTERM)
-        return out
-
-    monkeypatch.setattr(tempfile, name, made_then_signalled)
-    staged = outputs.staged_dir if kind == "dir" else outputs.staged_file
-    try:
-        with pytest.raises(SystemExit):
-            with staged(tmp_path / "out"):
-                pytest.fail("the block ran although SIGTERM came before it")
-        outputs._remove_live()  # what the exit handler does
-        assert sorted(p.name for p in tmp_path.iterdir()) == []
-    finally:
-        outputs._terminating = False
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+    temporary that no cleanup knew of): it is held until the temporary is registered, and the exit removes it.
+    A fresh interpreter, so that no other test's threads or handlers are in the way."""
+    p = subprocess.run([sys.executable, "-c", SIGTERM_AFTER_MKTEMP, str(tmp_path), kind], capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 128 + signal.SIGTERM, p.stderr
+    assert "block ran" not in p.stdout
+    assert sorted(x.name for x in tmp_path.iterdir()) == []
