@@ -145,3 +145,26 @@ def test_floor_heights_of_a_ground_robot(built):
     assert h.shape == (len(db),) and np.all(np.isfinite(h))
     # the simulated ground platform carries the LiDAR well under a metre above the drift's floor
     assert 0.2 < float(np.median(h)) < 1.2 and float(np.ptp(h)) < 0.5
+
+
+def test_the_brute_force_index_answers_as_the_tree():
+    """Beyond PlaceIndex.tree_max places the index scans all of q: the same places, the same order, the same
+    distances as the k-d tree (ties by index)."""
+    from threedeg.database import PlaceIndex
+
+    rng = np.random.default_rng(4)
+    q = rng.normal(size=(PlaceIndex.tree_max + 500, 16)).astype(np.float32)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[10] = q[11]  # a tie
+    flat = PlaceIndex(q)
+    assert flat.backend == "flat"
+    tree = PlaceIndex(q[:PlaceIndex.tree_max])
+    assert tree.backend == "kdtree"
+    from scipy.spatial import cKDTree
+
+    full = cKDTree(q.astype(np.float64), leafsize=16)
+    for x in [*rng.normal(size=(20, 16)), q[10]]:
+        x = (x / np.linalg.norm(x)).astype(np.float32)
+        d, i = flat.query(x, 50)
+        d_ref, i_ref = full.query(x.astype(np.float64), k=50)
+        assert np.array_equal(i, i_ref) and np.allclose(d, d_ref, atol=1e-6)
