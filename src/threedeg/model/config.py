@@ -95,8 +95,7 @@ class NetConfig:
 def default_net_config(variant: str) -> NetConfig:
     if variant == "3deg-eq":
         # Azimuth kept at full resolution (exact shift equivariance); elevation 16 → 8 (stride) → 4 → 2 → 1.
-        # q pools GeM + azimuthal spectrum: measured R@1 0.568 vs 0.394 (GeM alone) on tunnel-0 and 0.365 vs
-        # 0.238 on the held-out GM-KUM mine after the same 3 short epochs (MODEL_CARD.md of the default model).
+        # q pools GeM + azimuthal spectrum: GeM alone retrieved far worse (docs/tuning.md, "model").
         return NetConfig(variant=variant, pools=((2, 1), (2, 1), (2, 1)), first_stride_rows=2, w_dim=16,
                          q_pool="gem+spectrum")
     return NetConfig(variant=variant)

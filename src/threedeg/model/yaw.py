@@ -98,10 +98,7 @@ def yaw_from_head(cos_sin: np.ndarray) -> np.ndarray:
 # within it is a near tie. The trajectory's neighbouring places (known poses, other crops) see the same
 # query from a little further along: their correlations, turned into the place's frame by the known relative
 # yaw and summed with a Gaussian weight in distance, break some of those ties and average the sub-column
-# noise. Measured with benchmarks/bench_learning.py (3deg-eq, 4 held-out worlds, 1330 queries): σ 2 m took
-# the yaw MAE on the true place from 3.41° to 2.54° (half turns 16 → 10) with the model shipped on 13 Dec at
-# 18:40, 1.60° → 1.50° with the one after it; σ was chosen on the training worlds (unflipped MAE 1.23° alone,
-# 1.15° at σ 1–2 m, 1.24° at 4 m). The engine has it as an option (search.yaw_consensus_sigma_m).
+# noise. The engine has it as an option (search.yaw_consensus_sigma_m; docs/tuning.md says what it measured).
 
 
 @dataclass(frozen=True)
