@@ -33,6 +33,7 @@ import small_gicp
 from scipy.spatial import cKDTree
 
 from threedeg import __version__
+from threedeg.config import BuildConfig
 from threedeg.errors import InputError
 from threedeg.geometry import thin_by_distance as select_places  # build-db --spacing: consecutive places
 from threedeg.io.outputs import staged_dir
@@ -52,14 +53,15 @@ _ARRAYS = ("poses", "place_ids", "q", "w", "classes", "map_points", "floor_heigh
 
 @dataclass(frozen=True)
 class DatabaseConfig:
+    """What a build and a loaded database use: the build's groups of ``threedeg.config.Settings`` (whose
+    defaults and reasons these are)."""
+
     partition: PartitionConfig = field(default_factory=PartitionConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
-    # Places per describe() call while building (the runtime runs them one image per onnxruntime call): the
-    # workers cut at most three batches ahead of the description, so few images wait in memory.
-    batch_size: int = 16
-    spacing_m: float = 0.0  # keep trajectory poses at least this far apart (0: all)
-    # The model's image must cover at least this share of the scan LiDAR's vertical FOV, else refuse.
-    min_fov_overlap: float = 0.5
+    # The workers cut at most three batches ahead of the description, so few images wait in memory.
+    batch_size: int = BuildConfig.batch_size
+    spacing_m: float = BuildConfig.spacing_m
+    min_fov_overlap: float = BuildConfig.min_fov_overlap
 
     @classmethod
     def from_settings(cls, settings) -> DatabaseConfig:
