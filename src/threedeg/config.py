@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
-import stat
 import types
 import typing
 from dataclasses import dataclass, field
@@ -234,15 +232,15 @@ def load_settings(path: str | Path | None) -> Settings:
         return Settings()
     import yaml
 
+    from threedeg.io.files import require_regular_file
+
     path = Path(path)
-    try:
-        st = os.stat(path)
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such config file") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise InputError(f"{path}: not a regular file")
-    if st.st_size > 1 << 20:
-        raise InputError(f"{path}: a config file of {st.st_size} bytes is not a settings file")
+    if not path.exists():
+        raise InputError(f"{path}: no such config file")
+    require_regular_file(path)
+    size = path.stat().st_size
+    if size > 1 << 20:
+        raise InputError(f"{path}: a config file of {size} bytes is not a settings file")
     try:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except UnicodeDecodeError:
@@ -250,8 +248,6 @@ def load_settings(path: str | Path | None) -> Settings:
     except yaml.YAMLError as exc:
         raise InputError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
     return Settings.from_dict(data, source=str(path))
-
-
 
 
 def cmd_config() -> int:
