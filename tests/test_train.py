@@ -10,13 +10,14 @@ torch = pytest.importorskip("torch")
 
 from threedeg.errors import InputError  # noqa: E402
 from threedeg.geometry import invert, wrap_angle, yaw_of  # noqa: E402
+from threedeg.lidar import PRESETS, LidarModel  # noqa: E402
 from threedeg.model.config import NetConfig, default_net_config, default_spec  # noqa: E402
 from threedeg.model.losses import yaw_loss  # noqa: E402
 from threedeg.model.networks import ThreeDEG  # noqa: E402
 from threedeg.model.runtime import DescriptorModel  # noqa: E402
 from threedeg.partition import PartitionConfig  # noqa: E402
 from threedeg.train.command import cmd_train, run_training  # noqa: E402
-from threedeg.train.data import load_sequence_images  # noqa: E402
+from threedeg.train.data import check_lidar, load_sequence_images, open_training_sequence  # noqa: E402
 from threedeg.train.loop import TrainConfig, TripletObjective, roll_range, train  # noqa: E402
 from threedeg.train.sampling import TripletPool  # noqa: E402
 from threedeg.train.synthetic import make_synthetic_sequence  # noqa: E402
@@ -223,9 +224,13 @@ def test_bad_input(tmp_path, world):
         cmd_train([empty], tmp_path / "m1")
     with pytest.raises(InputError):
         cmd_train([tmp_path / "missing"], tmp_path / "m1")
-    other = make_synthetic_sequence(tmp_path / "hdl", seed=1, length=20.0, lidar="hdl32e")
-    with pytest.raises(InputError, match="LiDAR"):
+    # A sensor the model's image barely covers (+20°…+50°, the model's is ±16°) is refused; an HDL-32E is trained on.
+    upward = LidarModel("upward", 16, 20.0, 50.0, 1800, 0.3, 100.0)
+    other = make_synthetic_sequence(tmp_path / "up", seed=1, length=20.0, lidar=upward)
+    with pytest.raises(InputError, match="covers only"):
         cmd_train([other], tmp_path / "m2", init="default")
+    check_lidar(open_training_sequence(make_synthetic_sequence(tmp_path / "hdl", seed=1, length=20.0,
+                                                               lidar="hdl32e")), PRESETS["vlp16"])
     incomplete = tmp_path / "incomplete"
     incomplete.mkdir()
     (incomplete / "config.json").write_text("{}")
