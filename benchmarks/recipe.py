@@ -107,6 +107,65 @@ CLASSIFIER_WORLDS: list[tuple[str, str, int, float | None, str | None]] = [
 CLASSIFIER_SKIP = ("pittsburgh-0",)
 
 
+# Worlds whose maps are made the way other tools make them (threedeg.sim.map_styles) and whose scans come from
+# other sensors and platforms, off the mapping route at random yaw: so that the descriptor learns to match a live
+# scan against a drifted, blurred or voxel-centroid map. Seeds 10–29 are new layouts, used nowhere else; none is a
+# world of benchmarks/bench_foreign.py (its seeds are 31–48) nor a validation world.
+# (folder name, world, seed, scale, up axis, map style, LiDAR, platform, query offset m, place spacing m)
+STYLED_WORLDS: list[tuple] = [
+    ("tunnel-slam-10", "tunnel", 10, None, None, {"name": "slam", "ghosts_per_100m": 2.0, "unmapped_per_100m": 1.0},
+     "vlp16", "ground", 3.0, 1.0),
+    ("mine-slam-11", "mine", 11, None, None, {"name": "slam", "ghosts_per_100m": 1.0}, "hdl32e", "ground", 3.0, 2.0),
+    ("corridor-voxel-12", "corridor", 12, None, None, {"name": "voxel-centroid", "voxel_m": 0.1}, "os1-128",
+     "ground", 2.0, 1.0),
+    ("t-junction-slam-13", "t-junction", 13, None, None, {"name": "slam", "unmapped_per_100m": 1.0}, "vlp16",
+     "ground", 2.0, 1.0),
+    ("winding-slam-14", "winding", 14, None, None, {"name": "slam", "voxel_m": 0.1}, "os0-64", "aerial", 2.0, 2.0),
+    ("tiny-tunnel-voxel-15", "tiny-tunnel", 15, None, None, {"name": "voxel-centroid", "voxel_m": 0.25}, "vlp16",
+     "ground", 3.0, 1.0),
+    ("cave-a-slam-16", "tiles/subt-cave/type_a", 16, 0.191, "y", {"name": "slam", "ghosts_per_100m": 1.0}, "vlp16",
+     "ground", 2.0, 2.0),
+    ("cave-a-voxel-17", "tiles/subt-cave/type_a", 17, 0.191, "y", {"name": "voxel-centroid", "voxel_m": 0.15},
+     "os1-128", "ground", 2.0, 1.0),
+    ("mine-voxel-18", "mine", 18, None, None, {"name": "voxel-centroid", "voxel_m": 0.2}, "vlp16", "aerial", 3.0,
+     3.0),
+    ("tunnel-slam-19", "tunnel", 19, None, None, {"name": "slam", "drift_m_per_m": 0.05, "blur": 1.0}, "hdl32e",
+     "ground", 2.0, 2.0),
+    ("t-junction-voxel-20", "t-junction", 20, None, None, {"name": "voxel-centroid", "voxel_m": 0.05}, "os0-64",
+     "ground", 2.0, 1.0),
+    ("tiny-tunnel-slam-21", "tiny-tunnel", 21, None, None, {"name": "slam", "ghosts_per_100m": 3.0,
+     "unmapped_per_100m": 2.0}, "os1-128", "ground", 3.0, 1.0),
+]
+
+
+def simulate_styled(data: Path, worlds=STYLED_WORLDS, log=print, data_root: Path | None = None) -> list[Path]:
+    """Simulate each styled world into data/<name> (folders already there are kept; missing sources skipped)."""
+    from threedeg.errors import InputError
+    from threedeg.sim import WORLD_PRESETS, shared_world, simulate_sequence
+    from threedeg.sim.map_styles import resolve_map_style
+
+    out = []
+    for name, world, seed, scale, up_axis, style, lidar, platform, offset, spacing in worlds:
+        folder = data / name
+        if not (folder / "meta.json").exists():
+            source = shared_world(world, data_root)
+            if world not in WORLD_PRESETS and not Path(source).exists():
+                log(f"skip {name}: {source} not found (--data-root or $THREEDEG_DATA)")
+                continue
+            t0 = time.perf_counter()
+            kw = dict(style)
+            try:
+                simulate_sequence(source, folder, seed=seed, scale=scale, up_axis=up_axis, lidar=lidar,
+                                  platform=platform, spacing=spacing, query_offset_m=offset,
+                                  map_style=resolve_map_style(kw.pop("name"), **kw))
+            except InputError as exc:
+                log(f"skip {name}: {exc}")
+                continue
+            log(f"{name}: {time.perf_counter() - t0:.0f} s")
+        out.append(folder)
+    return out
+
+
 def classifier_train_dirs(data: Path) -> list[Path]:
     """The folders the classifier re-fit trains on: the descriptor's training worlds and CLASSIFIER_WORLDS."""
     names = [n for n, *_ in TRAIN_WORLDS if n not in CLASSIFIER_SKIP] + [n for n, *_ in CLASSIFIER_WORLDS]
@@ -230,6 +289,7 @@ def _cmd_ship(a) -> int:
 
 def _cmd_data(a) -> int:
     simulate_all(a.data, TRAIN_WORLDS + VAL_WORLDS + CLASSIFIER_WORLDS + BLIND_WORLDS, data_root=a.data_root)
+    simulate_styled(a.data, data_root=a.data_root)
     return 0
 
 
