@@ -115,7 +115,7 @@ def _recipe(w: ForeignWorld, queries: int) -> dict:
 
 
 def _engine_sha256() -> str:
-    """The source a database is made by (everything but the simulator, and the shipped model): a change to it
+    """The source a database is made by (everything but the simulator, and the shipped model's files): a change to it
     rebuilds the cached databases, since their calibration is part of what is measured."""
     import hashlib
 
@@ -123,7 +123,8 @@ def _engine_sha256() -> str:
 
     pkg = Path(threedeg.__file__).parent
     h = hashlib.sha256()
-    for f in [*sorted(pkg.rglob("*.py")), pkg / "data" / "models" / "default" / "config.json"]:
+    model = pkg / "data" / "models" / "default"
+    for f in [*sorted(pkg.rglob("*.py")), *sorted(p for p in model.iterdir() if p.suffix in (".json", ".onnx"))]:
         if "sim" not in f.relative_to(pkg).parts[:1]:
             h.update(str(f.relative_to(pkg)).encode() + f.read_bytes())
     return h.hexdigest()
@@ -190,6 +191,7 @@ def _build_db(w: ForeignWorld, seq: Path, db: Path, log) -> float | str:
 def score(w: ForeignWorld, seq_dir: Path, db_dir: Path, log) -> dict:
     from threedeg.database import PlaceDatabase
     from threedeg.errors import InputError
+    from threedeg.evaluate.metrics import true_relative_yaw, yaw_error_deg
     from threedeg.geometry import rotation_error_deg, translation_error
     from threedeg.io.sequence import Sequence
     from threedeg.relocalize import Relocalizer
@@ -204,6 +206,7 @@ def score(w: ForeignWorld, seq_dir: Path, db_dir: Path, log) -> dict:
     truth = seq.scan_poses.poses
     off = np.asarray(meta["queries"][0].get("off_trajectory_m", [np.nan] * len(seq)), dtype=float)
     ms, ok, wrong, answered, recall, reasons, conf = [], [], [], [], [], {}, []
+    labels, predicted, yaw_err = seq.labels, [], []
     for i in range(len(seq)):
         pts = seq.scan(i).xyz
         t = time.perf_counter()
@@ -223,7 +226,12 @@ def score(w: ForeignWorld, seq_dir: Path, db_dir: Path, log) -> dict:
         ok.append(good)
         wrong.append(bool(res.success) and not good)
         answered.append(bool(res.success))
-        recall.append(any(np.linalg.norm(places[c.place, :3, 3] - T[:3, 3]) <= RECALL_M for c in res.candidates[:10]))
+        near = [c for c in res.candidates[:10] if np.linalg.norm(places[c.place, :3, 3] - T[:3, 3]) <= RECALL_M]
+        recall.append(bool(near))
+        if near:  # the yaw head's δθ of the best-ranked right place, before refinement
+            yaw_err.append(float(yaw_error_deg(near[0].yaw_rad, true_relative_yaw(places[near[0].place], T))))
+        if labels is not None and res.classes:
+            predicted.append((labels[i], max(res.classes, key=res.classes.get)))
         if res.success:
             conf.append((getattr(res, "confidence", None), good))
         key = "wrong" if (res.success and not good) else (None if good else (res.reason or "not-localized"))
@@ -249,6 +257,8 @@ def score(w: ForeignWorld, seq_dir: Path, db_dir: Path, log) -> dict:
         "recall_at_10": round(float(recall.mean()), 4) if n else None,
         "median_ms": round(float(np.median(ms)), 1) if n else None,
         "p95_ms": round(float(np.percentile(ms, 95)), 1) if n else None,
+        "yaw_mae_deg": round(float(np.mean(yaw_err)), 2) if yaw_err else None,
+        **classifier_scores(predicted),
         "reasons": dict(sorted(reasons.items())), "success_by_offset": by_off,
         "relocalizer_ready_s": round(ready_s, 2),
     }
@@ -267,6 +277,22 @@ def score(w: ForeignWorld, seq_dir: Path, db_dir: Path, log) -> dict:
 
 
 CONFIDENCE_BINS = (0.0, 0.5, 0.8, 0.9, 0.95, 1.0000001)
+
+
+def classifier_scores(pairs: list[tuple[str, str]]) -> dict:
+    """The straight/junction/turn classifier against the simulator's labels (threedeg.sim.labels, the one label
+    rule): macro recall over the classes present, recall per class, and the confusion matrix (rows: true)."""
+    from threedeg.labels import CLASSES
+
+    if not pairs:
+        return {"classifier_macro_recall": None}
+    m = np.zeros((len(CLASSES), len(CLASSES)), int)
+    for true, pred in pairs:
+        m[CLASSES.index(true), CLASSES.index(pred)] += 1
+    present = m.sum(1) > 0
+    per = {c: round(float(m[k, k] / m[k].sum()), 4) for k, c in enumerate(CLASSES) if present[k]}
+    return {"classifier_macro_recall": round(float(np.mean(list(per.values()))), 4), "classifier_recall": per,
+            "classifier_confusion": {"classes": list(CLASSES), "rows_true_cols_predicted": m.tolist()}}
 
 
 def reliability(conf: list[tuple[float, bool]]) -> list[dict]:
@@ -290,6 +316,8 @@ def _summary(rows: list[dict]) -> dict:
             "max_wrong_rate": max(r["wrong_rate"] for r in rows),
             "min_recall_at_10": min(r["recall_at_10"] for r in rows),
             "max_median_ms": max(r["median_ms"] for r in rows), "max_p95_ms": max(r["p95_ms"] for r in rows),
+            "min_classifier_macro_recall": min((r["classifier_macro_recall"] for r in rows
+                                                if r.get("classifier_macro_recall") is not None), default=None),
             "reliability": _pooled_reliability(rows)}
 
 
