@@ -167,8 +167,10 @@ def simulate_styled(data: Path, worlds=STYLED_WORLDS, log=print, data_root: Path
 
 
 def classifier_train_dirs(data: Path) -> list[Path]:
-    """The folders the classifier re-fit trains on: the descriptor's training worlds and CLASSIFIER_WORLDS."""
-    names = [n for n, *_ in TRAIN_WORLDS if n not in CLASSIFIER_SKIP] + [n for n, *_ in CLASSIFIER_WORLDS]
+    """The folders the classifier re-fit trains on: the descriptor's training worlds, CLASSIFIER_WORLDS and
+    STYLED_WORLDS (those simulated)."""
+    names = [n for n, *_ in TRAIN_WORLDS if n not in CLASSIFIER_SKIP] + [n for n, *_ in CLASSIFIER_WORLDS] + \
+        [n for n, *_ in STYLED_WORLDS]
     return [data / n for n in names if (data / n / "meta.json").exists()]
 
 
@@ -270,7 +272,9 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--no-return-prob", type=float, default=None,
                    help="share of anchors given blocks of no return (threedeg.train.augment; default SamplingConfig's)")
     f.add_argument("--with-classifier-worlds", action="store_true",
-                   help="train the descriptor on CLASSIFIER_WORLDS too (default: TRAIN_WORLDS alone)")
+                   help="train the descriptor on CLASSIFIER_WORLDS and STYLED_WORLDS too (default: TRAIN_WORLDS)")
+    f.add_argument("--with-styled-worlds", action="store_true",
+                   help="train the descriptor on STYLED_WORLDS too (CLASSIFIER_WORLDS not)")
     sh = sub.add_parser("ship", help="copy a trained model folder into the package as the default")
     sh.add_argument("model", type=Path)
     sh.add_argument("--why", type=Path, required=True, help="Markdown: why this variant ships (measured)")
@@ -334,6 +338,8 @@ def _cmd_finetune(a) -> int:
     steps = ([f"{a.epochs} stage-1 epochs at lr {a.lr:g}"] if a.epochs else []) + \
         ([f"{a.epochs_stage2} stage-2 epochs at lr {a.lr_stage2:g}"] if a.epochs_stage2 else [])
     train = classifier_train_dirs(a.data) if a.with_classifier_worlds else _present(a.data, TRAIN_WORLDS)
+    if not a.with_classifier_worlds and a.with_styled_worlds:
+        train += _present(a.data, STYLED_WORLDS)
     val = _present(a.data, VAL_WORLDS)
     # The model's folder name, not its path: the card ships, the developer's folders do not.
     run_training(train, a.out, variant, init=a.model, val=val, config=cfg, progress=False, cache_dir=a.cache,
