@@ -146,6 +146,9 @@ def main_callback(version: bool = typer.Option(False, "--version", callback=_ver
 
 
 CONFIG_OPTION = typer.Option(None, "--config", help="Settings file (YAML, the layout `threedeg config` prints).")
+RERUN_OPTION = typer.Option(None, "--rerun", help="Write a Rerun recording (.rrd): map, scan at the estimate, "
+                            "candidates, answers (needs the 'viz' extra).")
+RERUN_SPAWN_OPTION = typer.Option(False, "--rerun-spawn", help="Open the Rerun viewer and stream to it (a display).")
 
 
 @app.command()
@@ -238,9 +241,12 @@ def locate(
     top_k: int = typer.Option(10, "--top-k", help="Candidates to retrieve and verify."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object (docs/design.md, 'locate --json')."),
     config: Path | None = CONFIG_OPTION,
+    rerun: Path | None = RERUN_OPTION,
+    rerun_spawn: bool = RERUN_SPAWN_OPTION,
 ):
     """Locate one scan in the map without an initial guess. Exit 0 localized, 1 not localized."""
-    _call("threedeg.relocalize", "cmd_locate", scan=scan, db=db, top_k=top_k, json_out=json_out, config=config)
+    _call("threedeg.relocalize", "cmd_locate", scan=scan, db=db, top_k=top_k, json_out=json_out, config=config,
+          rerun=rerun, rerun_spawn=rerun_spawn)
 
 
 @app.command()
@@ -252,10 +258,38 @@ def run(
     top_k: int = typer.Option(10, "--top-k"),
     lidar_topic: str | None = typer.Option(None, "--lidar-topic", help="PointCloud2 topic (bags)."),
     config: Path | None = CONFIG_OPTION,
+    rerun: Path | None = RERUN_OPTION,
+    rerun_spawn: bool = RERUN_SPAWN_OPTION,
 ):
     """Run over a stream of scans; re-localize when the trigger fires."""
     _call("threedeg.trigger", "cmd_run", source=source, db=db, trigger=trigger, out=out, top_k=top_k,
-          lidar_topic=lidar_topic, config=config)
+          lidar_topic=lidar_topic, config=config, rerun=rerun, rerun_spawn=rerun_spawn)
+
+
+@app.command()
+def ros2(
+    db: Path = typer.Option(..., "--db", help="Database folder."),
+    domain_id: int | None = typer.Option(None, "--domain-id", help="DDS domain (default: ROS_DOMAIN_ID, else 0)."),
+    points: str = typer.Option("/points", "--points", help="PointCloud2 topic (best effort, keep last 1)."),
+    pose_topic: str = typer.Option("/initialpose", "--pose-topic",
+                                   help="PoseWithCovarianceStamped out (reliable, volatile, depth 10)."),
+    status_topic: str = typer.Option("/threedeg/status", "--status-topic", help="std_msgs/String JSON per attempt."),
+    lost_topic: str = typer.Option("/threedeg/tracking_lost", "--lost-topic",
+                                   help="std_msgs/Bool: true re-localizes (until one succeeds)."),
+    request_topic: str = typer.Option("/threedeg/relocalize", "--request-topic",
+                                      help="std_msgs/Empty: one re-localization on the next scan."),
+    trigger: str = typer.Option("junction", help="always, junction (as `run`) or request (only when asked)."),
+    frame_id: str = typer.Option("map", "--frame-id", help="header.frame_id of the poses."),
+    lidar: str | None = typer.Option(None, help="The robot's LiDAR (preset or file) when not the database's."),
+    top_k: int = typer.Option(10, "--top-k"),
+    config: Path | None = CONFIG_OPTION,
+    rerun: Path | None = RERUN_OPTION,
+    rerun_spawn: bool = RERUN_SPAWN_OPTION,
+):
+    """A resident ROS 2 node over DDS (needs the 'ros2' extra): PointCloud2 in, poses and status out."""
+    _call("threedeg.ros2.node", "cmd_ros2", db=db, domain_id=domain_id, points=points, pose_topic=pose_topic,
+          status_topic=status_topic, lost_topic=lost_topic, request_topic=request_topic, trigger=trigger,
+          frame_id=frame_id, lidar=lidar, top_k=top_k, config=config, rerun=rerun, rerun_spawn=rerun_spawn)
 
 
 @app.command()

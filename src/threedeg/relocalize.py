@@ -587,7 +587,8 @@ def _overlap(prepared, probe: np.ndarray, seeds: np.ndarray, radius_m: float) ->
     return np.mean(d.reshape(len(seeds), -1) <= radius_m, axis=1)
 
 
-def cmd_locate(scan: Path, db: Path, top_k: int = 10, json_out: bool = False, config: Path | None = None) -> int:
+def cmd_locate(scan: Path, db: Path, top_k: int = 10, json_out: bool = False, config: Path | None = None,
+               rerun: Path | None = None, rerun_spawn: bool = False) -> int:
     """``threedeg locate``: exit 0 localized, 1 not localized (the result is printed either way)."""
     from threedeg.config import load_settings
     from threedeg.io import read_points
@@ -596,6 +597,10 @@ def cmd_locate(scan: Path, db: Path, top_k: int = 10, json_out: bool = False, co
 
     if top_k < 1:
         raise InputError(f"--top-k must be ≥ 1, not {top_k}")
+    if rerun is not None or rerun_spawn:
+        from threedeg.viz import check_recording_output
+
+        rerun = check_recording_output(rerun, inputs=(scan, db))
     settings = load_settings(config)
     cloud = read_points(scan)
     # As `run` does, a scan from another sensor than the database's is refused. One scan is judged only when it
@@ -603,6 +608,11 @@ def cmd_locate(scan: Path, db: Path, top_k: int = 10, json_out: bool = False, co
     shown = detect_lidar_or_none([cloud])
     database = PlaceDatabase.load(db, lidar=shown if shown is not None and shown.name in PRESETS else None)
     result = Relocalizer(database, settings).locate(cloud.xyz, top_k=top_k, source=str(scan))
+    if rerun is not None or rerun_spawn:
+        from threedeg.viz import recording
+
+        with recording(rerun, rerun_spawn, database) as rec:
+            rec.log_answer(0, None, cloud.xyz, result)
     if json_out:
         print(json.dumps(result.to_json()))
     else:

@@ -5,7 +5,8 @@ straight corridor) and where a robot most often loses track. The classifier's ju
 noisy scan to scan, so the trigger uses hysteresis (arm above ``on``, re-arm only after it falls below
 ``off``) and a debounce (``debounce`` consecutive scans above ``on`` before it fires). An external
 "tracking lost" signal fires on the next scan regardless, and so does a re-localization that failed:
-the trigger keeps asking on every scan until one succeeds (up to ``max_retries``).
+the trigger keeps asking on every scan until one succeeds (up to ``max_retries``). Mode ``request`` (the live node,
+``threedeg ros2``) fires only when asked — ``request()`` once, or tracking lost — never at junctions.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from pathlib import Path
 from threedeg.errors import InputError
 from threedeg.io.outputs import check_output_file, staged_file
 
-MODES = ("junction", "always")
+MODES = ("junction", "always", "request")  # request: only when asked (threedeg ros2)
 
 
 @dataclass(frozen=True)
@@ -48,7 +49,12 @@ class EventTrigger:
         self._armed = True  # False after firing, until the probability falls below `off`
         self._lost = False  # external or internal "tracking lost": fire on the next scan
         self._retries = 0
+        self._requested = False  # one re-localization asked for (threedeg ros2's request topic)
         self.reason = ""
+
+    def request(self) -> None:
+        """Someone asked for one re-localization: on the next scan, in any mode."""
+        self._requested = True
 
     def tracking_lost(self) -> None:
         """External signal (odometry diverged, a long gap): re-localize on the next scan."""
@@ -80,10 +86,14 @@ class EventTrigger:
         if cfg.mode == "always":
             self.reason = "always"
             return True
+        if self._requested:
+            self._requested = False
+            self.reason = "request"
+            return True
         if self._lost:
             self.reason = "tracking-lost"
             return True
-        if fire_junction:
+        if fire_junction and cfg.mode == "junction":
             self.reason = "junction"
             return True
         self.reason = ""
@@ -114,10 +124,11 @@ class AtomicLines:
         self._stack.__exit__(exc_type, exc, tb)  # closes the file, then renames it onto path or removes it
 
 
-def run_stream(source, relocalizer, trigger: EventTrigger, top_k: int = 10):
+def run_stream(source, relocalizer, trigger: EventTrigger, top_k: int = 10, recorder=None):
     """Yield one JSON object per scan: "scan", "triggered" (and "trigger": why it fired), and the locate fields when
     triggered. A scan with too few valid points (a dusty or blocked sensor) gets ``"skipped": "<why>"``
-    and ``"triggered": false`` and the stream goes on; a scan the reader cannot read still ends it."""
+    and ``"triggered": false`` and the stream goes on; a scan the reader cannot read still ends it. ``recorder``
+    (threedeg.viz.Recording, ``--rerun``) gets every answer."""
     from threedeg.relocalize import TooFewPoints
 
     for scan in source:
@@ -136,13 +147,16 @@ def run_stream(source, relocalizer, trigger: EventTrigger, top_k: int = 10):
             res = relocalizer.locate_observation(obs, top_k)
             trigger.report(res.success)
             rec.update(res.to_json())
+            if recorder is not None:
+                recorder.log_answer(int(scan.index), float(scan.timestamp), obs.points, res)
         else:
             rec["classes"] = obs.classes
         yield rec
 
 
 def cmd_run(source: Path, db: Path, trigger: str = "junction", out: Path | None = None, top_k: int = 10,
-            lidar_topic: str | None = None, config: Path | None = None) -> int:
+            lidar_topic: str | None = None, config: Path | None = None, rerun: Path | None = None,
+            rerun_spawn: bool = False) -> int:
     """``threedeg run``: JSON Lines over a scan source; exit 1 when re-localizations were triggered and none
     succeeded, else 0."""
     from threedeg.config import load_settings
@@ -152,10 +166,16 @@ def cmd_run(source: Path, db: Path, trigger: str = "junction", out: Path | None 
 
     settings = load_settings(config)
     config = TriggerConfig(mode=trigger)
+    if config.mode == "request":
+        raise InputError("--trigger request needs someone to ask: it is for the live node (threedeg ros2)")
     if top_k < 1:
         raise InputError(f"--top-k must be ≥ 1, not {top_k}")
     if out is not None:  # before any work: a new or regular file that is none of the inputs; '-' is stdout
         out = check_output_file(out, "run", inputs=(source, db), stdout_ok=True)
+    if rerun is not None or rerun_spawn:
+        from threedeg.viz import check_recording_output
+
+        rerun = check_recording_output(rerun, inputs=(source, db, out))
     src = open_scan_source(Path(source), lidar_topic=lidar_topic)
     hint = src.lidar_hint
     database = PlaceDatabase.load(db, lidar=hint)
@@ -167,18 +187,21 @@ def cmd_run(source: Path, db: Path, trigger: str = "junction", out: Path | None 
     counts = {"scans": 0, "fired": 0, "failed": 0, "skipped": 0}
 
     def emit(write) -> None:
-        for rec in run_stream(src, reloc, trig, top_k):
+        for rec in run_stream(src, reloc, trig, top_k, recorder):
             counts["scans"] += 1
             counts["fired"] += rec["triggered"]
             counts["failed"] += rec["triggered"] and not rec.get("success")
             counts["skipped"] += "skipped" in rec
             write(json.dumps(rec))
 
-    if out is None:
-        emit(lambda line: print(line, flush=True))
-    else:
-        with AtomicLines(Path(out)) as sink:
-            emit(sink.write)
-        print(f"{out}: {counts['scans']} scans, {counts['fired']} re-localizations, {counts['failed']} not "
-              f"localized, {counts['skipped']} skipped (too few valid points)", file=sys.stderr)
+    from threedeg.viz import recording
+
+    with recording(rerun, rerun_spawn, database) as recorder:
+        if out is None:
+            emit(lambda line: print(line, flush=True))
+        else:
+            with AtomicLines(Path(out)) as sink:
+                emit(sink.write)
+            print(f"{out}: {counts['scans']} scans, {counts['fired']} re-localizations, {counts['failed']} not "
+                  f"localized, {counts['skipped']} skipped (too few valid points)", file=sys.stderr)
     return 1 if counts["fired"] and counts["failed"] == counts["fired"] else 0

@@ -80,7 +80,10 @@ def decode_pointcloud2(msg, where: str = "PointCloud2") -> PointCloud:
                          f"(fields: {', '.join(names) or 'none'})")
     n_rows, width, step, row_step = int(msg.height), int(msg.width), int(msg.point_step), int(msg.row_step)
     dtype = pointcloud2_dtype(msg.fields, step, bool(msg.is_bigendian), where)
-    data = np.asarray(msg.data, dtype=np.uint8)
+    data = msg.data
+    if isinstance(data, (bytes, bytearray, memoryview)):  # a DDS message's (threedeg.ros2): viewed, not copied
+        data = np.frombuffer(data, np.uint8)
+    data = np.asarray(data, dtype=np.uint8)
     if row_step < width * step or len(data) < n_rows * row_step:
         raise InputError(f"{where}: PointCloud2 data holds {len(data)} bytes, the header needs "
                          f"{n_rows} rows × {row_step} bytes with {width} points of {step} bytes")

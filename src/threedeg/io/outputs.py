@@ -3,8 +3,9 @@
 Every command that writes calls a guard before any work: an output folder must be absent, an empty folder, or
 an earlier output of the same kind that the command recognises by its marker (a database's ``database.json``, a
 model's ``config.json``, a sequence's ``meta.json``, the ``threedeg-output.json`` of an evaluate report or a demo
-folder); an output file must be absent or a regular file of its kind (``run``'s JSON Lines, a PNG). Neither may
-be, or hold, one of the command's inputs, and an existing output file may not lie in an input folder.
+folder); an output file must be absent or a regular file of its kind (``run``'s JSON Lines, a PNG, a Rerun
+recording). Neither may be, or hold, one of the command's inputs, and an existing output file may not lie in an
+input folder.
 Anything else is an ``InputError`` naming the path, and nothing is touched.
 
 Writes are staged: a temporary sibling is filled, given the permissions the umask asks for, and renamed into
@@ -163,10 +164,17 @@ def _is_png(path: Path) -> bool:
     return not head or head == b"\x89PNG\r\n\x1a\n"
 
 
+def _is_rrd(path: Path) -> bool:
+    """A Rerun recording (``--rerun``): empty, or its format's magic (RRF0, RRF1, RRF2 …)."""
+    head = _head(path, 4)
+    return not head or (head[:3] == b"RRF" and head[3:4].isdigit())
+
+
 # kind of an output file: (what the messages call it, how the command recognises its own earlier output)
 FILE_KINDS = {
     "run": ("output of 'threedeg run' (JSON Lines)", _is_run_output),
     "png": ("PNG image", _is_png),
+    "rrd": ("Rerun recording (.rrd)", _is_rrd),
 }
 
 
