@@ -26,10 +26,10 @@ NEEDS_EXTRA = "--rerun needs the 'viz' extra: pip install 'threedeg[viz]'"
 
 def check_recording_output(path: Path | None, inputs: Iterable = ()) -> Path | None:
     """The output guard for ``--rerun`` (before any work): a new file or an earlier recording; the extra is there."""
-    import importlib.util
-
-    if importlib.util.find_spec("rerun") is None:
-        raise InputError(NEEDS_EXTRA)
+    try:
+        import rerun  # noqa: F401
+    except ImportError:
+        raise InputError(NEEDS_EXTRA) from None
     if path is None:
         return None
     from threedeg.io.outputs import check_output_file

@@ -346,16 +346,16 @@ def cmd_ros2(db: Path, domain_id: int | None = None, points: str = "/points", po
              lidar: str | None = None, top_k: int = 10, config: Path | None = None, rerun: Path | None = None,
              rerun_spawn: bool = False) -> int:
     """``threedeg ros2``: serve until SIGINT/SIGTERM; exit 0 then."""
-    import importlib.util
-
     from threedeg.config import load_settings
     from threedeg.database import PlaceDatabase
     from threedeg.relocalize import Relocalizer
     from threedeg.trigger import EventTrigger, TriggerConfig
     from threedeg.viz import check_recording_output, recording
 
-    if importlib.util.find_spec("cyclonedds") is None:
-        raise InputError(NEEDS_EXTRA)
+    try:
+        import cyclonedds  # noqa: F401
+    except ImportError:
+        raise InputError(NEEDS_EXTRA) from None
     topics = Topics(points, pose_topic, status_topic, lost_topic, request_topic)
     domain = domain_id_of(domain_id)
     trig = EventTrigger(TriggerConfig(mode=trigger))

@@ -1,0 +1,184 @@
+"""`threedeg ros2` against a second process playing the robot, over loopback DDS: poses of a simulated tunnel's
+scans within 0.5 m / 5° and stamped with the scans' stamps, malformed clouds skipped with a status entry while the
+node stays up, the newest scan answered under overload with the drops counted, the request and lost topics, and a
+clean stop on SIGINT / SIGTERM."""
+
+from __future__ import annotations
+
+import importlib.util
+import itertools
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("cyclonedds", reason="needs the 'ros2' extra (cyclonedds)")
+
+from threedeg.refine import relative_pose_error
+from threedeg.ros2.pointcloud2 import Field, Layout, layout_of
+from threedeg.ros2.robot import Robot
+
+T0 = 1_700_000_000.0  # the scans' stamps: T0 + 0.1 s per scan
+
+
+class Node:
+    """`threedeg ros2` in its own process, on a domain of its own (no other run hears it)."""
+
+    def __init__(self, db, *args: str):
+        self.domain = 100 + random.randrange(100)
+        self.proc = subprocess.Popen([sys.executable, "-m", "threedeg.cli", "ros2", "--db", str(db), "--domain-id",
+                                      str(self.domain), *args], stderr=subprocess.PIPE, text=True,
+                                     env={**os.environ, "ROS_DOMAIN_ID": "0"})
+        self.robot = Robot(self.domain)
+        assert self.robot.wait_for_node(60), self.stop()
+
+    def stop(self, sig=signal.SIGTERM) -> str:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        try:
+            return self.proc.communicate(timeout=30)[1]
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return self.proc.communicate()[1] + "\n(killed)"
+
+
+@pytest.fixture(scope="module")
+def scans(tiny_world):
+    seq, db = tiny_world
+    return [(seq.scan(i).xyz, seq.scan_poses.poses[i]) for i in range(len(seq))], db
+
+
+def _answered(robot: Robot, n: int):
+    return lambda r: len(r.statuses) >= n
+
+
+def test_poses_match_the_truth_and_carry_the_scans_stamps(scans, tmp_path):
+    data, db = scans
+    record = importlib.util.find_spec("rerun") is not None  # the 'viz' extra: the node records its answers too
+    node = Node(db, "--trigger", "always", "--frame-id", "world", *(["--rerun", str(tmp_path / "live.rrd")] * record))
+    robot = node.robot
+    layouts = [dict(), dict(float64=True, big_endian=True), dict(height=4, pad=6)]  # drivers differ
+    for i, (xyz, _) in enumerate(data):
+        xyz = xyz[: len(xyz) // 4 * 4]  # the organized layout needs whole rows
+        robot.publish(xyz, T0 + 0.1 * i, **layouts[i % len(layouts)])
+        assert robot.wait_until(_answered(robot, i + 1), 30), node.stop()
+    err = node.stop(signal.SIGINT)
+    assert node.proc.returncode == 0, err
+    assert "stopped: 6 scans received" in err
+    assert [s["stamp"] for s in robot.statuses] == pytest.approx([T0 + 0.1 * i for i in range(len(data))], abs=1e-6)
+    assert all(s["dropped"] == 0 and s["triggered"] and "timing_ms" in s for s in robot.statuses)
+    assert len(robot.poses) >= len(data) - 1  # a tiny tunnel may leave one scan ambiguous, never wrong
+    for stamp, T, cov, _, frame in robot.poses:
+        i = round((stamp - T0) / 0.1)
+        assert stamp == pytest.approx(T0 + 0.1 * i, abs=1e-6) and frame == "world"
+        dt, dr = relative_pose_error(T, data[i][1])
+        assert dt < 0.5 and dr < 5.0, (i, dt, dr)
+        assert np.allclose(cov, cov.T) and np.all(np.linalg.eigvalsh(cov) > 0)
+        assert robot.statuses[i]["success"] and robot.statuses[i]["covariance_diagonal"] == pytest.approx(
+            np.diag(cov), rel=1e-5)
+    if record:
+        rrd = tmp_path / "live.rrd"
+        assert rrd.stat().st_size > 1000 and rrd.read_bytes()[:3] == b"RRF" and not list(tmp_path.glob(".live*"))
+
+
+def _malformed(xyz: np.ndarray) -> dict[str, Layout]:
+    good = layout_of(xyz)
+    same = vars(good)
+    return {
+        "no x field": Layout(**{**same, "fields": [f for f in good.fields if f.name != "x"]}),
+        "short data": Layout(**{**same, "data": good.data[: len(good.data) // 2]}),
+        "point_step 0": Layout(**{**same, "point_step": 0, "row_step": 0, "data": b""}),
+        "10^8 points": Layout(**{**same, "height": 10_000, "width": 10_000}),
+        "a field past the point": Layout(**{**same, "fields": [*good.fields, Field("t", good.point_step, 6)]}),
+    }
+
+
+def test_malformed_clouds_get_a_status_and_the_next_scan_is_answered(scans):
+    data, db = scans
+    node = Node(db, "--trigger", "always")
+    robot = node.robot
+    bad = _malformed(data[0][0])
+    sent = 0
+    for what, lay in bad.items():
+        robot.publish_layout(lay, T0 + sent)
+        sent += 1
+        assert robot.wait_until(_answered(robot, sent), 20), (what, node.stop())
+    robot.publish(np.full((5000, 3), np.nan), T0 + sent)  # a blocked sensor
+    assert robot.wait_until(_answered(robot, sent + 1), 20), node.stop()
+    robot.publish(data[1][0], T0 + sent + 1)
+    assert robot.wait_until(_answered(robot, sent + 2), 30), node.stop()
+    err = node.stop()
+    assert node.proc.returncode == 0, err
+    reasons = [s["reason"] for s in robot.statuses]
+    assert reasons[: len(bad)] == ["malformed"] * len(bad)
+    assert reasons[len(bad)] == "too-few-points"
+    assert all(s["skipped"] and not s["success"] for s in robot.statuses[:-1])
+    assert "point_step is 0" in robot.statuses[2]["skipped"] and "10000 × 10000" in robot.statuses[3]["skipped"]
+    assert robot.statuses[-1]["success"] and robot.statuses[-1]["stamp"] == pytest.approx(T0 + sent + 1)
+    assert err.count("skipped (malformed)") == len(bad)  # one log line each
+
+
+def test_under_overload_the_newest_scan_is_answered_and_drops_are_counted(scans, tmp_path):
+    data, db = scans
+    # Registration at 4 cm scan voxels: 150–400 ms a scan here, against one every 50 ms.
+    (tmp_path / "slow.yaml").write_text("registration:\n  scan_voxel_m: 0.04\n")
+    node = Node(db, "--trigger", "always", "--config", str(tmp_path / "slow.yaml"))
+    robot = node.robot
+    n = 40
+    for i in range(n):
+        robot.publish(data[i % len(data)][0], T0 + 0.05 * i)
+        time.sleep(0.05)
+        robot.collect()
+    # The node finishes what it holds, then answers the newest scan: the last one it received.
+    assert robot.wait_until(lambda r: r.statuses and r.statuses[-1]["scan"] == r.statuses[-1]["received"] - 1
+                            and r.statuses[-1]["received"] >= n - 2, 20), node.stop()
+    err = node.stop()
+    assert node.proc.returncode == 0, err
+    st = robot.statuses
+    assert 2 <= len(st) < n / 2, len(st)
+    # Newest first: each answer after the first is about a scan that came no earlier than the last one the node
+    # had received when it finished the answer before (a queue would answer the very next scan).
+    for prev, cur in itertools.pairwise(st):
+        assert cur["scan"] >= prev["received"] - 1 and cur["scan"] > prev["scan"] + 1, (prev, cur)
+    last = st[-1]
+    assert last["dropped"] == last["received"] - len(st) > n / 2
+    assert f"{last['received']} scans received, {last['dropped']} dropped" in err
+
+
+def test_request_mode_answers_only_when_asked(scans):
+    data, db = scans
+    node = Node(db, "--trigger", "request")
+    robot = node.robot
+    for i in range(3):
+        robot.publish(data[i][0], T0 + i)
+        time.sleep(0.2)
+    assert not robot.wait_until(_answered(robot, 1), 1.0)  # nobody asked
+    robot.request()
+    time.sleep(0.3)
+    robot.publish(data[3][0], T0 + 3)
+    assert robot.wait_until(_answered(robot, 1), 20), node.stop()
+    robot.tracking_lost()
+    time.sleep(0.3)
+    robot.publish(data[4][0], T0 + 4)
+    assert robot.wait_until(_answered(robot, 2), 20), node.stop()
+    node.stop()
+    assert [(s["stamp"], s["trigger"]) for s in robot.statuses] == [(T0 + 3, "request"), (T0 + 4, "tracking-lost")]
+
+
+def test_without_the_extras_it_is_one_line_and_exit_2(tmp_path):
+    # In a fresh interpreter where cyclonedds and rerun cannot be imported: what a user without the extras sees.
+    code = ("import sys\n"
+            "sys.modules['cyclonedds'] = sys.modules['rerun'] = None  # import raises ImportError\n"
+            "from threedeg.cli import main\n"
+            "sys.argv = ['threedeg', *sys.argv[1:]]\n"
+            "main()\n")
+    for args, needs in ((["ros2", "--db", str(tmp_path)], "'ros2' extra"),
+                        (["locate", "--db", str(tmp_path), str(tmp_path / "s.pcd"), "--rerun", "x.rrd"],
+                         "'viz' extra")):
+        p = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=60)
+        assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and needs in p.stderr, p.stderr
