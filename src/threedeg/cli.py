@@ -201,6 +201,11 @@ def train(
     variant: str = typer.Option("3deg-eq", help="oreos, 3deg or 3deg-eq (the shipped model's)."),
     init: str | None = typer.Option(None, help="Fine-tune from a model folder, or 'default' for the shipped one."),
     epochs: int | None = typer.Option(None, help="Stage-1 epochs (default from the config)."),
+    epochs_stage2: int | None = typer.Option(None, "--epochs-stage2",
+                                             help="Stage-2 epochs, with the classifier (default from the config)."),
+    triplets: int | None = typer.Option(None, "--triplets",
+                                        help="Triplets per epoch, shared out among the --nproc processes "
+                                             "(default from the config)."),
     val: list[Path] = typer.Option([], "--val", help="Held-out sequence folders for validation."),
     device: str = typer.Option("auto", help="cpu, cuda or auto."),
     seed: int = typer.Option(0),
@@ -211,11 +216,16 @@ def train(
     no_return_prob: float = typer.Option(0.0, "--no-return-prob",
                                          help="Share of training scans given blocks of no return (holes; the "
                                               "shipped model's last fine-tune used 0.5)."),
+    nproc: int = typer.Option(1, "--nproc", help="Training processes (torchrun, DDP): one per GPU on CUDA, on CPU "
+                                                  "they share the cores (1 to 64)."),
+    threads: int | None = typer.Option(None, "--threads",
+                                       help="CPU threads of each process (default: the cores / --nproc)."),
 ):
     """Train the descriptor network (needs the 'train' extra: PyTorch)."""
     _call("threedeg.train.command", "cmd_train", dirs=dirs, out=out, variant=variant, init=init,
           epochs=epochs, val=val, device=device, seed=seed, resume=resume, classifier_only=classifier_only,
-          no_return_prob=no_return_prob)
+          no_return_prob=no_return_prob, nproc=nproc, threads=threads, epochs_stage2=epochs_stage2,
+          triplets=triplets)
 
 
 @app.command("build-db")

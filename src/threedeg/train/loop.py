@@ -1,7 +1,8 @@
 """The training procedure (docs/design.md, "The equations"): stage 1 (place + yaw, no classifier), stage 2
 (fine-tuning with
 the classifier on class-balanced resampled anchors, label smoothing). Adam, fixed seeds, validation
-recall@1 and yaw error each epoch, safetensors checkpoints with resume, CPU or CUDA, DDP under torchrun.
+recall@1 and yaw error each epoch, safetensors checkpoints with resume, CPU or CUDA (bf16 autocast), DDP
+under torchrun (threedeg.train.distributed; docs/design.md, "Distributed training").
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from threedeg.errors import InputError
 from threedeg.evaluate.metrics import classifier_recall, recall_and_yaw, roll_queries
 from threedeg.model.config import ModelConfig
 from threedeg.model.losses import (
@@ -29,8 +31,9 @@ from threedeg.model.losses import (
 )
 from threedeg.model.networks import ThreeDEG, correlation_logits
 from threedeg.model.yaw import yaw_from_features, yaw_from_head
+from threedeg.train import distributed
 from threedeg.train.data import SequenceImages
-from threedeg.train.sampling import SamplingConfig, TripletPool
+from threedeg.train.sampling import SamplingConfig, TripletPool, epoch_share
 
 
 @dataclass(frozen=True)
@@ -69,16 +72,21 @@ class TrainConfig:
 
 
 class TripletObjective(nn.Module):
-    """L = L_pr + w_θ L_θ (+ w_c L_c in stage 2) on a triplet batch; one module so DDP can wrap it."""
+    """L = L_pr + w_θ L_θ (+ w_c L_c in stage 2) on a triplet batch; one module so DDP can wrap it. With `bf16`
+    (CUDA) the descriptor runs under bf16 autocast."""
 
-    def __init__(self, model: ThreeDEG, cfg: TrainConfig):
+    def __init__(self, model: ThreeDEG, cfg: TrainConfig, bf16: bool = False):
         super().__init__()
         self.model = model
         self.cfg = cfg
+        self.bf16 = bf16
 
     def forward(self, a, p, n, delta, label_a, label_p, use_classifier: bool):
         b = a.shape[0]
-        q, w = self.model.descriptor(torch.cat([a, p, n]))
+        with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=self.bf16):
+            q, w = self.model.descriptor(torch.cat([a, p, n]))
+        # The losses in fp32: the correlation's FFT has no bf16 kernel, and the margins are small differences.
+        q, w = q.float(), w.float()
         qa, qp, qn = q[:b], q[b:2 * b], q[2 * b:]
         wa, wp = w[:b], w[b:2 * b]
         parts = {"place": triplet_loss(qa, qp, qn, self.cfg.margin)}
@@ -206,22 +214,17 @@ def roll_range(model: ThreeDEG, cfg: TrainConfig, stage: int, step: int, steps_p
 # -- the loop ---------------------------------------------------------------------------------------------
 def _start_processes(device: str, cfg: TrainConfig):
     """The device, and this process's rank among ``world`` (DDP under torchrun, else 0 of 1)."""
-    import torch.distributed as dist
-
-    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
     dev = pick_device(device)
-    if distributed and not dist.is_initialized():
-        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
-    rank = dist.get_rank() if distributed else 0
-    world = dist.get_world_size() if distributed else 1
+    distributed.start(dev)
     torch.manual_seed(cfg.seed)
     if dev.type == "cpu":
         torch.set_num_threads(max(1, cfg.threads))
-    return dev, distributed, rank, world
+    return dev, distributed.is_distributed(), distributed.rank(), distributed.world_size()
 
 
 def _resume(checkpoint_dir: Path, model: ThreeDEG, dev, cfg: TrainConfig, total_epochs: int, log):
-    """The training state and the optimiser of the stage it stopped in, from the checkpoint."""
+    """The training state and the optimiser of the stage it stopped in, from the checkpoint (every process
+    reads the same file: the same weights and optimiser state everywhere)."""
     state, opt_state = load_checkpoint(checkpoint_dir, model)
     model.to(dev)
     stage = 1 if state["epoch"] < cfg.epochs else 2
@@ -235,12 +238,26 @@ def _resume(checkpoint_dir: Path, model: ThreeDEG, dev, cfg: TrainConfig, total_
     return state, opt
 
 
-def _run_epoch(model, objective, opt, pool, cfg: TrainConfig, epoch: int, rank: int, steps: int, dev,
-               advance) -> tuple[int, bool, dict[str, float]]:
-    """One epoch of optimiser steps: (stage, whether negatives were hard, summed losses)."""
+LOSS_PARTS = ("loss", "place", "yaw", "class")
+
+
+def _epoch_means(sums: dict[str, float], steps: int, world: int, dev) -> dict[str, float]:
+    """The epoch's mean of each loss part over the steps of all processes (parts no step had are left out)."""
+    if world == 1:
+        return {k: v / steps for k, v in sums.items()}
+    totals = distributed.sum_over_processes([sums.get(k, 0.0) for k in LOSS_PARTS]
+                                            + [float(k in sums) for k in LOSS_PARTS], dev)
+    return {k: totals[i] / (steps * world) for i, k in enumerate(LOSS_PARTS) if totals[len(LOSS_PARTS) + i] > 0}
+
+
+def _run_epoch(model, objective, opt, pool, cfg: TrainConfig, epoch: int, rank: int, world: int, steps: int,
+               dev, advance) -> tuple[int, bool, dict[str, float]]:
+    """One epoch of optimiser steps: (stage, whether negatives were hard, summed losses). Each process draws
+    its anchors from its own share of the epoch (threedeg.train.sampling.epoch_share)."""
     stage = 1 if epoch < cfg.epochs else 2
     hard = stage == 2 or epoch >= round(cfg.hard_after * cfg.epochs)
     rng = np.random.default_rng([cfg.seed, epoch, rank])
+    share = epoch_share(len(pool), cfg.seed, epoch, rank, world)
     model.train()
     sums: dict[str, float] = {}
 
@@ -248,8 +265,8 @@ def _run_epoch(model, objective, opt, pool, cfg: TrainConfig, epoch: int, rank: 
         return torch.from_numpy(np.ascontiguousarray(x)).to(dev)
 
     for step in range(steps):
-        slots = (pool.balanced_slots(rng, cfg.batch) if stage == 2
-                 else rng.integers(0, len(pool), cfg.batch))
+        slots = (pool.balanced_slots(rng, cfg.batch, share) if stage == 2
+                 else share[rng.integers(0, len(share), cfg.batch)])
         tb = pool.sample(rng, slots, hard, roll_range(model, cfg, stage, epoch * steps + step, steps))
         loss, parts = objective(t(tb.anchor), t(tb.positive), t(tb.negative), t(tb.delta_theta),
                                 t(tb.anchor_label), t(tb.positive_label), stage == 2)
@@ -277,29 +294,34 @@ def _validate_and_log(record: dict, seconds: float, model, val_seqs, dev, cfg: T
         log(f"epoch {epoch}/{total_epochs} stage {stage} loss {record['loss']:.4f} ({seconds:.0f} s)")
 
 
+def _triplet_pool(train_seqs: list[SequenceImages], cfg: TrainConfig, world: int) -> TripletPool:
+    pool = TripletPool(train_seqs, cfg.sampling)
+    if len(pool) == 0:
+        raise InputError("training data: no scan has a map place or another scan within "
+                         f"{cfg.sampling.positive_m} m (poses in another frame than the map?)")
+    if len(pool) < world:
+        raise InputError(f"training data: {len(pool)} anchor scans for {world} processes (fewer processes)")
+    return pool
+
+
 def train(model: ThreeDEG, mcfg: ModelConfig, train_seqs: list[SequenceImages], val_seqs: list[SequenceImages],
           cfg: TrainConfig, device: str = "auto", checkpoint_dir: Path | None = None, resume: bool = False,
           progress: bool = True, log: Callable[[str], None] = print,
           on_stage1_end: Callable[[ThreeDEG, dict], None] | None = None) -> dict:
-    """Train in place; returns {"history": [...], "seconds": ..., "epoch_seconds": [...]}."""
-    import torch.distributed as dist
-
-    dev, distributed, rank, world = _start_processes(device, cfg)
+    """Train in place; returns {"history": [...], "seconds": ..., "epoch_seconds": [...]}. Under torchrun each
+    process trains its share of every epoch's triplets; rank 0 alone validates, logs and checkpoints."""
+    dev, is_distributed, rank, world = _start_processes(device, cfg)
     model.to(dev)
-    pool = TripletPool(train_seqs, cfg.sampling)
-    if len(pool) == 0:
-        from threedeg.errors import InputError
-        raise InputError("training data: no scan has a map place or another scan within "
-                         f"{cfg.sampling.positive_m} m (poses in another frame than the map?)")
-    objective: nn.Module = TripletObjective(model, cfg)
-    if distributed:
-        objective = nn.parallel.DistributedDataParallel(
-            objective, device_ids=[dev.index] if dev.type == "cuda" else None, find_unused_parameters=True)
+    pool = _triplet_pool(train_seqs, cfg, world)
     total_epochs = cfg.epochs + (cfg.epochs_stage2 if model.classifier is not None else 0)
     state = {"epoch": 0, "history": [], "epoch_seconds": []}
     opt = _make_optimizer(model, 1, cfg)
     if resume and checkpoint_dir is not None and (checkpoint_dir / "state.json").exists():
         state, opt = _resume(checkpoint_dir, model, dev, cfg, total_epochs, log)
+    objective: nn.Module = TripletObjective(model, cfg, bf16=dev.type == "cuda")
+    if is_distributed:
+        objective = nn.parallel.DistributedDataParallel(
+            objective, device_ids=[dev.index] if dev.type == "cuda" else None, find_unused_parameters=True)
     steps = max(1, cfg.triplets_per_epoch // (cfg.batch * world))
     t_start = time.perf_counter()
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
@@ -311,11 +333,11 @@ def train(model: ThreeDEG, mcfg: ModelConfig, train_seqs: list[SequenceImages], 
             if epoch == cfg.epochs and state.get("stage") != 2:
                 opt = _make_optimizer(model, 2, cfg)
             t0 = time.perf_counter()
-            stage, hard, sums = _run_epoch(model, objective, opt, pool, cfg, epoch, rank, steps, dev,
+            stage, hard, sums = _run_epoch(model, objective, opt, pool, cfg, epoch, rank, world, steps, dev,
                                            lambda: bar.advance(task))
             seconds = time.perf_counter() - t0
             record = {"epoch": epoch + 1, "stage": stage, "hard_negatives": hard, "seconds": round(seconds, 2),
-                      **{k: v / steps for k, v in sums.items()}}
+                      **_epoch_means(sums, steps, world, dev)}
             if rank == 0:
                 _validate_and_log(record, seconds, model, val_seqs, dev, cfg, total_epochs, log)
             state["history"].append(record)
@@ -327,6 +349,5 @@ def train(model: ThreeDEG, mcfg: ModelConfig, train_seqs: list[SequenceImages], 
             if rank == 0 and on_stage1_end is not None and epoch + 1 == cfg.epochs:
                 on_stage1_end(model, state)
     state["seconds"] = time.perf_counter() - t_start
-    if distributed:
-        dist.barrier()
+    distributed.barrier()
     return state

@@ -122,13 +122,30 @@ class TripletPool:
                             roll(self.images[n_idx], kn), delta.astype(np.float32),
                             self.labels[a_idx], self.labels[p_idx], ka)
 
-    def balanced_slots(self, rng: np.random.Generator, n: int) -> np.ndarray:
-        """n anchor slots resampled so that each class is drawn equally often (stage 2)."""
-        lab = self.labels[self.anchors]
+    def balanced_slots(self, rng: np.random.Generator, n: int, among: np.ndarray | None = None) -> np.ndarray:
+        """n anchor slots, from `among` (default all), resampled so that each class is drawn equally often
+        (stage 2)."""
+        among = np.arange(len(self.anchors)) if among is None else among
+        lab = self.labels[self.anchors[among]]
         classes = [c for c in np.unique(lab) if c >= 0]
         if not classes:
-            return rng.integers(0, len(self.anchors), n)
+            return among[rng.integers(0, len(among), n)]
         weight = np.zeros(len(lab))
         for c in classes:
             weight[lab == c] = 1.0 / np.sum(lab == c)
-        return rng.choice(len(lab), size=n, p=weight / weight.sum())
+        return among[rng.choice(len(lab), size=n, p=weight / weight.sum())]
+
+
+# The stream of the shared shuffle, apart from the processes' own streams (seed, epoch, rank).
+SHARE_STREAM = 2**31 - 1
+
+
+def epoch_share(n_anchors: int, seed: int, epoch: int, rank: int, world: int) -> np.ndarray:
+    """The anchor slots one process draws its triplets from in an epoch: one shuffle of all slots from the
+    shared seed, dealt out by rank, so that the processes' shares are disjoint and together hold every slot.
+
+    A share is a set, returned sorted: one process's share is then every slot in order, and it draws exactly
+    the triplets a training draws without the split.
+    """
+    order = np.random.default_rng([seed, epoch, SHARE_STREAM]).permutation(n_anchors)
+    return np.sort(order[rank::world])
