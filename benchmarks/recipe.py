@@ -138,6 +138,11 @@ STYLED_WORLDS: list[tuple] = [
 ]
 
 
+# Query scans per styled world: enough anchors for training; the simulator's default (2 per metre of route) made
+# a 1 km mine with a 32-beam sensor a quarter of an hour of ray casting.
+STYLED_QUERIES = 400
+
+
 def simulate_styled(data: Path, worlds=STYLED_WORLDS, log=print, data_root: Path | None = None) -> list[Path]:
     """Simulate each styled world into data/<name> (folders already there are kept; missing sources skipped)."""
     from threedeg.errors import InputError
@@ -156,7 +161,7 @@ def simulate_styled(data: Path, worlds=STYLED_WORLDS, log=print, data_root: Path
             kw = dict(style)
             try:
                 simulate_sequence(source, folder, seed=seed, scale=scale, up_axis=up_axis, lidar=lidar,
-                                  platform=platform, spacing=spacing, query_offset_m=offset,
+                                  platform=platform, spacing=spacing, query_offset_m=offset, queries=STYLED_QUERIES,
                                   map_style=resolve_map_style(kw.pop("name"), **kw))
             except InputError as exc:
                 log(f"skip {name}: {exc}")
