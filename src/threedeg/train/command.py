@@ -140,8 +140,7 @@ def run_training(dirs, out: Path, variant: str = "3deg-eq", init=None, epochs=No
     process runs it; rank 0 alone speaks and writes the model folder, the others wait for it at a barrier."""
     rank = distributed.rank()
     log = log if rank == 0 else _quiet
-    dev = pick_device(device)
-    distributed.start(dev)
+    joined = distributed.start(pick_device(device))
     inp = check_training_inputs(dirs, out, variant, init, val, cols, log)
     distributed.barrier()  # every process has checked --out before rank 0 writes into it
     dirs, val, out, mcfg = inp.dirs, inp.val, inp.out, inp.mcfg
@@ -184,7 +183,8 @@ def run_training(dirs, out: Path, variant: str = "3deg-eq", init=None, epochs=No
         save_model(model.cpu(), mcfg, out, card=model_card(mcfg, cfg, dirs, val, result, note),
                    training=_training_record(dirs, val, seed, result))
     distributed.barrier()  # the model folder is whole before any process returns
-    distributed.finish()
+    if joined:
+        distributed.finish()
     return result
 
 

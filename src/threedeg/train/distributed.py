@@ -31,15 +31,17 @@ def is_distributed() -> bool:
     return world_size() > 1
 
 
-def start(dev: torch.device) -> None:
-    """Join the process group once (idempotent); on CUDA this process uses the GPU of its local rank."""
+def start(dev: torch.device) -> bool:
+    """Join the process group once; on CUDA this process uses the GPU of its local rank. True when this call
+    joined it (its caller then leaves it, `finish`), False outside torchrun or when already joined."""
     import torch.distributed as dist
 
     if not is_distributed() or dist.is_initialized():
-        return
+        return False
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
     dist.init_process_group("nccl" if dev.type == "cuda" else "gloo", timeout=BARRIER_TIMEOUT)
+    return True
 
 
 def barrier() -> None:
