@@ -187,20 +187,14 @@ def log(line: str) -> None:
     print(f"threedeg ros2: {line}", file=sys.stderr, flush=True)
 
 
-class Worker:
-    """Decode, trigger, locate and answer one scan at a time (the main thread)."""
+class Asks:
+    """What the lost and request topics asked for since the last scan (set by the receiver thread)."""
 
-    def __init__(self, reloc, trigger, topics: Topics, frame_id: str, top_k: int, recorder=None,
-                 check_lidar: bool = True):
-        self.reloc, self.trigger, self.topics = reloc, trigger, topics
-        self.frame_id, self.top_k, self.recorder = frame_id, top_k, recorder
+    def __init__(self):
         self._lock = threading.Lock()
         self._lost = self._request = False
-        self._lidar_tries = 0 if check_lidar else 3
-        self.lidar_problem: str | None = None
-        self.counts = {"attempts": 0, "localized": 0, "skipped": 0}
 
-    def on_lost(self) -> None:  # the receiver thread
+    def on_lost(self) -> None:
         with self._lock:
             self._lost = True
 
@@ -208,13 +202,25 @@ class Worker:
         with self._lock:
             self._request = True
 
-    def _apply_signals(self) -> None:
+    def apply(self, trigger) -> None:
         with self._lock:
             lost, request, self._lost, self._request = self._lost, self._request, False, False
         if lost:
-            self.trigger.tracking_lost()
+            trigger.tracking_lost()
         if request:
-            self.trigger.request()
+            trigger.request()
+
+
+class Worker:
+    """Decode, trigger, locate and answer one scan at a time (the main thread)."""
+
+    def __init__(self, reloc, trigger, asks: Asks, topics: Topics, frame_id: str, top_k: int, recorder=None,
+                 check_lidar: bool = True):
+        self.reloc, self.trigger, self.asks, self.topics = reloc, trigger, asks, topics
+        self.frame_id, self.top_k, self.recorder = frame_id, top_k, recorder
+        self._lidar_tries = 0 if check_lidar else 3
+        self.lidar_problem: str | None = None
+        self.counts = {"attempts": 0, "localized": 0, "skipped": 0}
 
     def handle(self, item, bus: Bus, mailbox: Mailbox) -> dict | None:
         """The status record of one scan (None when the trigger let it pass), published with its pose."""
@@ -238,7 +244,7 @@ class Worker:
                 where: str) -> dict | None:
         from threedeg.relocalize import TooFewPoints
 
-        self._apply_signals()
+        self.asks.apply(self.trigger)
         try:
             obs, fired = self._observe(xyz, where)
         except TooFewPoints as exc:
@@ -367,24 +373,25 @@ def cmd_ros2(db: Path, domain_id: int | None = None, points: str = "/points", po
         rerun = check_recording_output(rerun, inputs=(db,))
     settings = load_settings(config)
     t0 = time.monotonic()
-    database = PlaceDatabase.load(db, lidar=lidar)
-    if trig.config.mode == "junction" and not database.model.has_classifier:
-        raise InputError(f"{db}: the database's model ({database.model.variant}) has no classifier; "
-                         "use --trigger always or request")
-    reloc = Relocalizer(database, settings)
-    with recording(rerun, rerun_spawn, database) as recorder:
-        worker = Worker(reloc, trig, topics, frame_id, top_k, recorder, check_lidar=lidar is None)
-        mailbox, stop = Mailbox(), threading.Event()
-        previous = _stop_on_signals(stop)
-        bus = Bus(domain, topics, mailbox, worker.on_lost, worker.on_request)
-        try:
+    mailbox, asks, stop, previous = Mailbox(), Asks(), threading.Event(), {}
+    # On the wire first: DDS discovery runs while the database loads, and early scans wait in the mailbox.
+    bus = Bus(domain, topics, mailbox, asks.on_lost, asks.on_request)
+    try:
+        database = PlaceDatabase.load(db, lidar=lidar)
+        if trig.config.mode == "junction" and not database.model.has_classifier:
+            raise InputError(f"{db}: the database's model ({database.model.variant}) has no classifier; "
+                             "use --trigger always or request")
+        reloc = Relocalizer(database, settings)
+        with recording(rerun, rerun_spawn, database) as recorder:
+            worker = Worker(reloc, trig, asks, topics, frame_id, top_k, recorder, check_lidar=lidar is None)
             log(f"ready in {time.monotonic() - t0:.2f} s: {len(database)} places, {dds_topic(topics.points)} on "
                 f"domain {domain}, trigger {trig.config.mode}, poses on {topics.pose}")
+            previous = _stop_on_signals(stop)  # from here on Ctrl-C and SIGTERM end it between scans
             serve(worker, bus, mailbox, stop)
-        finally:
-            bus.close()
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
+    finally:
+        bus.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     c = worker.counts
     log(f"stopped: {mailbox.received} scans received, {mailbox.dropped} dropped for newer ones, "
         f"{c['attempts']} re-localizations ({c['localized']} localized), {c['skipped']} skipped")
