@@ -4,7 +4,8 @@ Point-to-plane Gauss–Newton at the verified pose (docs/design.md, "ROS 2 node"
 moved to m_i = R p_i + t, nearest map point q_i with normal n_i) has the residual r_i = n_iᵀ(m_i − q_i) and, for a
 shift δt and a turn δθ about fixed axes through the sensor, the Jacobian J_i = [n_iᵀ, ((m_i − t) × n_i)ᵀ]; then
 Σ = σ² (Σ_i J_iᵀ J_i)⁻¹ with σ² = Σ r_i² / (N − 6), plus a floor for what the residuals cannot show (the map's
-own error). A direction no surface constrains (a corridor's axis) gets a large variance, not an infinite one.
+own error). A direction without any information (a lone plane's in-plane shift) gets a large variance, not an
+infinite one; a corridor's axis, held only by the estimated normals' noise, a loose one (tests/test_ros2_covariance.py).
 """
 
 from __future__ import annotations
