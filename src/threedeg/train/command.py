@@ -248,8 +248,9 @@ def cmd_train(dirs, out, variant="3deg-eq", init=None, epochs=None, val=(), devi
         from threedeg.train.launch import launch
 
         check_training_inputs(dirs, out, variant, init, val, log=_quiet)  # all bad input before any process
-        return launch(_child_args(dirs, out, variant, init, epochs, val, device, seed, resume, no_return_prob,
-                                  threads, epochs_stage2, triplets), nproc, threads)
+        args = _child_args(dirs, out, variant, init, epochs, val, device, seed, resume, no_return_prob, threads,
+                           epochs_stage2, triplets)
+        return launch(["-m", "threedeg.train", *args], nproc, threads)
     base = TrainConfig()
     sizes = {k: v for k, v in (("epochs_stage2", epochs_stage2), ("triplets_per_epoch", triplets)) if v is not None}
     config = replace(base, threads=threads, sampling=replace(base.sampling, no_return_prob=float(no_return_prob)),

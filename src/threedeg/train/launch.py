@@ -91,11 +91,13 @@ def _failure(logs: Path, nproc: int) -> tuple[str, int]:
             f"{logs})", 2 if code == 2 else 3)
 
 
-def launch(child_args: list[str], nproc: int, threads: int) -> int:
-    """Run `python -m threedeg.train CHILD_ARGS` in `nproc` processes; 0, or the failure's line and exit code."""
+def launch(entry: list[str], nproc: int, threads: int) -> int:
+    """Run `python ENTRY` (`-m threedeg.train ARGS`, or a script and its arguments) in `nproc` processes; 0, or the
+    failure's line and exit code. The launcher parses ENTRY too: no argument may abbreviate one of its options
+    (`--nproc` would be taken for its `--nproc-per-node`)."""
     logs = Path(tempfile.mkdtemp(prefix=f"threedeg-train-{time.strftime('%Y%m%dT%H%M%S')}-"))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}",
-           f"--log-dir={logs}", "--redirects=2", "-m", "threedeg.train", *child_args]
+           f"--log-dir={logs}", "--redirects=2", *entry]
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}  # else the launcher sets 1 and says so
     with open(logs / "torchrun.log", "wb") as err:
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stderr=err, env=env, start_new_session=True)
