@@ -150,7 +150,7 @@ class Bus:
                         got = reader.take(N=1)
                     except Exception:  # a message its type cannot decode (a truncated CDR stream): gone, counted
                         self.undecodable += 1
-                        continue
+                        break
                     if not got:
                         break
                     if getattr(got[0], "sample_info", None) is not None and got[0].sample_info.valid_data:
