@@ -6,6 +6,8 @@
     python benchmarks/recipe.py finetune DATA_DIR MODEL_DIR OUT   # stage 2 again from a model, then re-fit
         # (--epochs N first continues stage 1 from the model: hard negatives, lr --lr, new triplets by --seed)
     python benchmarks/recipe.py ship MODEL_DIR --why WHY.md   # make a trained model the package's default
+    python benchmarks/recipe.py gpu DATA_DIR OUT --nproc N   # all the shipped model's steps on N CUDA GPUs, bf16
+        # (benchmarks/recipe_gpu.py; never run yet, it needs a GPU: --dry-run checks and prints the plan anywhere)
 
 DATA_DIR receives the simulated sequence folders. The meshes, point maps and cave tiles some worlds are made from
 are read from the shared data folder: `--data-root DIR`, else $THREEDEG_DATA, else ../shared/data beside the
@@ -280,6 +282,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="train the descriptor on CLASSIFIER_WORLDS and STYLED_WORLDS too (default: TRAIN_WORLDS)")
     f.add_argument("--with-styled-worlds", action="store_true",
                    help="train the descriptor on STYLED_WORLDS too (CLASSIFIER_WORLDS not)")
+    from recipe_gpu import add_parser as add_gpu_parser  # beside this file
+
+    add_gpu_parser(sub)
     sh = sub.add_parser("ship", help="copy a trained model folder into the package as the default")
     sh.add_argument("model", type=Path)
     sh.add_argument("--why", type=Path, required=True, help="Markdown: why this variant ships (measured)")
@@ -375,8 +380,14 @@ def _cmd_train(a) -> int:
     return 0
 
 
+def _cmd_gpu(a) -> int:
+    from recipe_gpu import cmd_gpu
+
+    return cmd_gpu(a)
+
+
 COMMANDS = {"ship": _cmd_ship, "data": _cmd_data, "classifier": _cmd_classifier, "finetune": _cmd_finetune,
-            "train": _cmd_train}
+            "train": _cmd_train, "gpu": _cmd_gpu}
 
 
 def main(argv=None) -> int:
