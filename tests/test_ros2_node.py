@@ -182,3 +182,29 @@ def test_without_the_extras_it_is_one_line_and_exit_2(tmp_path):
                          "'viz' extra")):
         p = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=60)
         assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and needs in p.stderr, p.stderr
+
+
+def _os1_64_like_scan() -> np.ndarray:
+    """Points on an Ouster OS1-64's 64 beams (a sensor the database was not built for)."""
+    from threedeg.lidar import PRESETS
+
+    el = np.radians(PRESETS["os1-64"].beam_elevations_deg())
+    az = np.linspace(-np.pi, np.pi, 1024, endpoint=False)
+    e, a = np.meshgrid(el, az, indexing="ij")
+    r = 8 + np.random.default_rng(0).uniform(0, 4, e.shape)
+    return np.stack([r * np.cos(e) * np.cos(a), r * np.cos(e) * np.sin(a), r * np.sin(e)], -1).reshape(-1, 3)
+
+
+def test_scans_of_another_lidar_are_refused_as_run_refuses_them(scans):
+    data, db = scans
+    node = Node(db, "--trigger", "always")
+    robot = node.robot
+    robot.publish(_os1_64_like_scan(), T0)
+    assert robot.wait_until(_answered(robot, 1), 20), node.stop()
+    robot.publish(data[0][0], T0 + 1)  # from here on the node knows the sensor is not the database's
+    assert robot.wait_until(_answered(robot, 2), 20), node.stop()
+    err = node.stop()
+    second = robot.statuses[1]
+    assert second["reason"] == "lidar-mismatch" and not second["success"]
+    assert "os1-64" in second["skipped"] and "vlp16" in second["skipped"] and "--lidar" in second["skipped"]
+    assert node.proc.returncode == 0 and err.count("skipped (lidar-mismatch)") == 1, err
