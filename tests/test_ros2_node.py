@@ -62,6 +62,7 @@ def test_poses_match_the_truth_and_carry_the_scans_stamps(scans, tmp_path):
     record = importlib.util.find_spec("rerun") is not None  # the 'viz' extra: the node records its answers too
     node = Node(db, "--trigger", "always", "--frame-id", "world", *(["--rerun", str(tmp_path / "live.rrd")] * record))
     robot = node.robot
+    _check_what_a_ros2_node_would_match(robot.node_endpoints())
     layouts = [dict(), dict(float64=True, big_endian=True), dict(height=4, pad=6)]  # drivers differ
     for i, (xyz, _) in enumerate(data):
         xyz = xyz[: len(xyz) // 4 * 4]  # the organized layout needs whole rows
@@ -84,6 +85,24 @@ def test_poses_match_the_truth_and_carry_the_scans_stamps(scans, tmp_path):
     if record:
         rrd = tmp_path / "live.rrd"
         assert rrd.stat().st_size > 1000 and rrd.read_bytes()[:3] == b"RRF" and not list(tmp_path.glob(".live*"))
+
+
+def _check_what_a_ros2_node_would_match(found: dict) -> None:
+    """rmw_cyclonedds matches by DDS topic and type name (rt/…, pkg::msg::dds_::T_), plain CDR, and QoS."""
+    from cyclonedds.core import Policy
+
+    names = {"points": ("rt/points", "sensor_msgs::msg::dds_::PointCloud2_"),
+             "lost": ("rt/threedeg/tracking_lost", "std_msgs::msg::dds_::Bool_"),
+             "request": ("rt/threedeg/relocalize", "std_msgs::msg::dds_::Empty_"),
+             "pose": ("rt/initialpose", "geometry_msgs::msg::dds_::PoseWithCovarianceStamped_"),
+             "status": ("rt/threedeg/status", "std_msgs::msg::dds_::String_")}
+    assert {k: (e.topic_name, e.type_name) for k, e in found.items()} == names
+    xcdr1 = Policy.DataRepresentation(use_cdrv0_representation=True)
+    for key, e in found.items():
+        assert e.qos[Policy.DataRepresentation] == xcdr1 and Policy.Durability.Volatile in e.qos, key
+        out = key in ("pose", "status")
+        assert isinstance(e.qos[Policy.Reliability], Policy.Reliability.Reliable) == out, key
+        assert e.qos[Policy.History] == Policy.History.KeepLast(1 if key == "points" else 10), key
 
 
 def _malformed(xyz: np.ndarray) -> dict[str, Layout]:

@@ -46,6 +46,16 @@ class Robot:
             time.sleep(0.05)
         return False
 
+    def node_endpoints(self) -> dict:
+        """What the node announced for each of its topics (cyclonedds DcpsEndpoint: topic_name, type_name, qos), as
+        seen from here: what a ROS 2 node on the other side matches against."""
+        mine = {"points": self.clouds, "lost": self.lost, "request": self.requests}
+        found = {k: [w.get_matched_subscription_data(h) for h in w.get_matched_subscriptions()]
+                 for k, w in mine.items()}
+        for k, r in (("pose", self._poses), ("status", self._status)):
+            found[k] = [r.get_matched_publication_data(h) for h in r.get_matched_publications()]
+        return {k: v[0] for k, v in found.items() if v}
+
     def publish(self, xyz: np.ndarray, stamp_s: float, frame_id: str = "lidar", **layout) -> None:
         """The points as a PointCloud2 (``layout``: threedeg.ros2.pointcloud2.layout_of's options)."""
         self.publish_layout(layout_of(xyz, **layout), stamp_s, frame_id)
