@@ -56,8 +56,11 @@ STEPS = [
 
 
 def add_parser(sub) -> None:
+    import argparse
+
     g = sub.add_parser("gpu", help="retrain the shipped model from scratch on CUDA GPUs (never run yet: needs a GPU; "
-                                   "--dry-run checks and prints the plan anywhere)")
+                                   "--dry-run checks and prints the plan anywhere)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     g.add_argument("data", type=Path)
     g.add_argument("out", type=Path)
     g.add_argument("--nproc", type=int, default=1, help="processes, one per GPU (1 to 64)")
@@ -159,7 +162,8 @@ def _run_steps(a) -> None:
     from threedeg.train.classifier import ClassifierFitConfig, refit_classifier
     from threedeg.train.command import run_training
 
-    joined = distributed.start(torch.device("cuda", distributed.local_rank()))
+    dev = torch.device("cuda", distributed.local_rank()) if a.device == "cuda" else torch.device("cpu")
+    joined = distributed.start(dev)
     previous = None
     for step in STEPS:
         out = a.out / step.name
@@ -167,7 +171,7 @@ def _run_steps(a) -> None:
             cfg = _config(step, a)
             train, val = _worlds(step, a.data)
             run_training(train, out, "3deg-eq", init=None if step.first else str(previous), val=val, config=cfg,
-                         device="cuda", seed=step.seed, resume=True, progress=False, cache_dir=a.cache,
+                         device=a.device, seed=step.seed, resume=True, progress=False, cache_dir=a.cache,
                          note=f"GPU recipe (benchmarks/recipe_gpu.py), step {step.name}: {cfg.epochs} stage-1 and "
                               f"{cfg.epochs_stage2} stage-2 epochs of {cfg.triplets_per_epoch} triplets, batch "
                               f"{cfg.batch} in each of {distributed.world_size()} processes, seed {step.seed}.")
@@ -193,6 +197,7 @@ def _worker_main(argv: list[str]) -> int:
     w.add_argument("--threads", type=int, required=True)
     w.add_argument("--cache", type=Path, required=True)
     w.add_argument("--triplet-scale", type=float, default=None)
+    w.add_argument("--device", default="cuda", help="cuda (cpu: only to try the steps out on tiny sizes)")
     a = w.parse_args(argv)
     os.makedirs(a.out, exist_ok=True)
     _run_steps(a)

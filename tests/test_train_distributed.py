@@ -141,3 +141,26 @@ def test_bad_nproc_and_missing_data_before_any_process(world, tmp_path, monkeypa
     r = CliRunner().invoke(app, ["train", str(tmp_path / "missing"), "--out", str(tmp_path / "m"), "--nproc", "2"])
     assert r.exit_code == 2 and len(r.stderr.strip().splitlines()) == 1 and "missing" in r.stderr, r.stderr
     assert not list(tmp_path.glob("threedeg-train-*"))  # no launcher was started
+
+
+def test_gpu_recipe_checks_its_arguments_on_a_cpu_machine(world, tmp_path):
+    """`recipe.py gpu` cannot run without CUDA here; its checks and its plan (--dry-run) can."""
+    recipe = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "recipe.py")
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "tunnel-0").symlink_to(world)  # a folder of recipe.py's TRAIN_WORLDS
+
+    def gpu(*args):
+        return subprocess.run([sys.executable, recipe, "gpu", data, tmp_path / "out", *args], capture_output=True,
+                              text=True, timeout=120)
+
+    r = gpu("--nproc", "0")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--nproc" in r.stderr, r.stderr
+    r = gpu("--nproc", "2", "--dry-run")
+    plan = [json.loads(line) for line in r.stdout.splitlines()]
+    assert r.returncode == 0 and plan[0]["step"] == "1-train" and len(plan) == 8, r.stderr
+    # Batch 256 and 8 × the triplets of recipe.py's first step (4096 at batch 32), shared out among 2 processes.
+    assert plan[0]["triplets_per_epoch"] == 8 * 4096 and plan[0]["steps_per_epoch_per_process"] == 64
+    if torch.cuda.device_count() < 2:
+        r = gpu("--nproc", "2")
+        assert r.returncode == 2 and "CUDA" in r.stderr and not (tmp_path / "out").exists(), r.stderr
