@@ -7,7 +7,7 @@ from threedeg.cli import app
 
 
 def main() -> None:
-    app(args=["train", *sys.argv[1:]], prog_name="python -m threedeg.train")
+    app(args=["train", *sys.argv[1:]], prog_name="threedeg")  # its usage: `threedeg train`, the same arguments
 
 
 if __name__ == "__main__":

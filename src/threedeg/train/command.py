@@ -240,8 +240,9 @@ def cmd_train(dirs, out, variant="3deg-eq", init=None, epochs=None, val=(), devi
         raise InputError(f"--device: use cpu, cuda or auto, not '{device}'")
     if not 0.0 <= float(no_return_prob) <= 1.0:
         raise InputError(f"--no-return-prob: a share from 0 to 1, not {no_return_prob}")
-    if epochs_stage2 is not None and epochs_stage2 < 0:
-        raise InputError(f"--epochs-stage2: at least 0, not {epochs_stage2}")
+    for name, value in (("--epochs", epochs), ("--epochs-stage2", epochs_stage2)):
+        if value is not None and value < 0:
+            raise InputError(f"{name}: at least 0, not {value}")
     if triplets is not None and triplets < 1:
         raise InputError(f"--triplets: at least 1, not {triplets}")
     if nproc > 1 and not distributed.is_distributed():
