@@ -41,3 +41,18 @@ def test_a_file_that_is_not_a_recording_is_not_replaced(tiny_world, tmp_path):
     assert mine.read_text() == "my notes\n"
     with pytest.raises(InputError, match="is an input"):
         cmd_locate(tmp_path / "scan.pcd", db, rerun=tmp_path / "scan.pcd")
+
+
+def test_spawning_a_viewer_without_a_display_is_one_line(tiny_world, tmp_path, monkeypatch):
+    import sys
+
+    from threedeg.errors import InputError
+    from threedeg.relocalize import cmd_locate
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the display test is Linux's (DISPLAY / WAYLAND_DISPLAY)")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    _, db = tiny_world
+    with pytest.raises(InputError, match="needs a display"):
+        cmd_locate(tmp_path / "any.pcd", db, rerun_spawn=True)

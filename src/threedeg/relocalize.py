@@ -600,7 +600,7 @@ def cmd_locate(scan: Path, db: Path, top_k: int = 10, json_out: bool = False, co
     if rerun is not None or rerun_spawn:
         from threedeg.viz import check_recording_output
 
-        rerun = check_recording_output(rerun, inputs=(scan, db))
+        rerun = check_recording_output(rerun, inputs=(scan, db), spawn=rerun_spawn)
     settings = load_settings(config)
     cloud = read_points(scan)
     # As `run` does, a scan from another sensor than the database's is refused. One scan is judged only when it

@@ -175,7 +175,7 @@ def cmd_run(source: Path, db: Path, trigger: str = "junction", out: Path | None 
     if rerun is not None or rerun_spawn:
         from threedeg.viz import check_recording_output
 
-        rerun = check_recording_output(rerun, inputs=(source, db, out))
+        rerun = check_recording_output(rerun, inputs=(source, db, out), spawn=rerun_spawn)
     src = open_scan_source(Path(source), lidar_topic=lidar_topic)
     hint = src.lidar_hint
     database = PlaceDatabase.load(db, lidar=hint)

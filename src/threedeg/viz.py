@@ -10,6 +10,7 @@ a temporary renamed into place when the command ends. Needs the ``viz`` extra (`
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Iterable, Iterator
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
@@ -24,12 +25,19 @@ TRAJECTORY_ANSWERS = 1000  # the trajectory line joins this many last answers
 NEEDS_EXTRA = "--rerun needs the 'viz' extra: pip install 'threedeg[viz]'"
 
 
-def check_recording_output(path: Path | None, inputs: Iterable = ()) -> Path | None:
-    """The output guard for ``--rerun`` (before any work): a new file or an earlier recording; the extra is there."""
+def check_recording_output(path: Path | None, inputs: Iterable = (), spawn: bool = False) -> Path | None:
+    """The guard for ``--rerun`` / ``--rerun-spawn`` (before any work): the extra is there, a viewer can open, and
+    the file is new or an earlier recording."""
+    import os
+
     try:
         import rerun  # noqa: F401
     except ImportError:
         raise InputError(NEEDS_EXTRA) from None
+    if spawn and sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or
+                                                           os.environ.get("WAYLAND_DISPLAY")):
+        raise InputError("--rerun-spawn needs a display (no DISPLAY or WAYLAND_DISPLAY here): write a file with "
+                         "--rerun OUT.rrd and open it with `rerun OUT.rrd` where there is one")
     if path is None:
         return None
     from threedeg.io.outputs import check_output_file
@@ -62,7 +70,10 @@ def recording(path: Path | None, spawn: bool = False, db=None) -> Iterator[Recor
         if db is not None:
             rec.log_database(db)
         yield rec
-        stream.flush()
+        try:
+            stream.flush(timeout_sec=10.0)
+        except RuntimeError as exc:  # the viewer was closed: the file sink has what was logged
+            print(f"threedeg: the Rerun viewer did not take the last data ({exc})", file=sys.stderr)
         stream.disconnect()  # the file is complete before staged_file renames it
 
 

@@ -370,7 +370,7 @@ def cmd_ros2(db: Path, domain_id: int | None = None, points: str = "/points", po
     if not frame_id.strip():
         raise InputError("--frame-id must not be empty")
     if rerun is not None or rerun_spawn:
-        rerun = check_recording_output(rerun, inputs=(db,))
+        rerun = check_recording_output(rerun, inputs=(db,), spawn=rerun_spawn)
     settings = load_settings(config)
     t0 = time.monotonic()
     mailbox, asks, stop, previous = Mailbox(), Asks(), threading.Event(), {}
