@@ -1,9 +1,10 @@
 """`threedeg ros2` against a robot over loopback DDS: messages in, answers out, latency, start-up and memory.
 
     python benchmarks/bench_ros2.py [--world tunnel] [--queries 40] [--located 100] [--messages 10000]
-                                    [--rate 200] [--work DIR]
+                                    [--rate 200] [--work DIR] [--db DB --seq SEQUENCE_DIR]
 
-Simulates WORLD (``tunnel``: a 500 m network; ``--queries`` scans with ground truth), builds its database, starts
+Simulates WORLD (``tunnel``: a 500 m network; ``--queries`` scans with ground truth) and builds its database, or
+takes ``--db`` and the first ``--queries`` scans of ``--seq`` (a sequence folder: scans and scans.tum), starts
 ``python -m threedeg.cli ros2 --db DB --trigger request`` on a random DDS domain (100–199) and plays the robot
 from this process (threedeg.ros2.robot: PointCloud2 best effort, as a LiDAR driver publishes). What it measures:
 
@@ -49,10 +50,13 @@ def rss_mib(pid: int) -> tuple[float, float]:
     return round(fields.get("VmRSS", 0.0), 1), round(fields.get("VmHWM", 0.0), 1)
 
 
-def prepare(work: Path, world: str, queries: int):
+def prepare(work: Path, world: str, queries: int, seq_dir: Path | None = None, db: Path | None = None):
     from threedeg.io.sequence import Sequence
     from threedeg.sim import simulate_sequence
 
+    if seq_dir is not None and db is not None:  # your own database and the sequence folder of its scans
+        seq = Sequence.open(seq_dir, need_poses=True)
+        return [(seq.scan(i).xyz, seq.scan_poses.poses[i]) for i in range(min(len(seq), queries))], db
     seq_dir, db = work / f"{world}-seq", work / f"{world}-db"
     if not (seq_dir / "meta.json").exists():
         simulate_sequence(world, seq_dir, seed=11, queries=queries)
@@ -173,15 +177,18 @@ def main(argv=None) -> int:
     ap.add_argument("--messages", type=int, default=10_000)
     ap.add_argument("--rate", type=float, default=200.0)
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "threedeg-bench-ros2")
+    ap.add_argument("--db", type=Path, help="an existing database (with --seq: no simulation)")
+    ap.add_argument("--seq", type=Path, help="the sequence folder of its scans (scans.tum: the truth)")
     args = ap.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
-    scans, db = prepare(args.work, args.world, args.queries)
+    scans, db = prepare(args.work, args.world, args.queries, args.seq, args.db)
     domain = 100 + random.randrange(100)
     proc, robot, t0, ready, log = start_node(db, domain, args.work / "node.log")
     try:
         _, _, got = one_answer(robot, scans[0][0], 1.0)
         first = None if got is None else round(got[0]["received_at"] - t0, 3)
-        out = {"world": args.world, "scans": len(scans), "domain": domain, "startup_ready_s": round(ready, 3),
+        out = {"world": str(args.seq) if args.seq else args.world, "scans": len(scans), "domain": domain,
+               "startup_ready_s": round(ready, 3),
                "startup_first_answer_s": first}
         out.update(measure_latency(robot, scans, args.located))
         out["stream"] = stream(robot, proc, scans, args.messages, args.rate)
