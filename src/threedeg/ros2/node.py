@@ -219,6 +219,7 @@ class Worker:
         self.reloc, self.trigger, self.asks, self.topics = reloc, trigger, asks, topics
         self.frame_id, self.top_k, self.recorder = frame_id, top_k, recorder
         self._lidar_tries = 0 if check_lidar else 3
+        self._checking = threading.Lock()
         self.lidar_problem: str | None = None
         self.counts = {"attempts": 0, "localized": 0, "skipped": 0}
 
@@ -237,7 +238,7 @@ class Worker:
         if self.lidar_problem:
             return self._skip(bus, mailbox, base, came, "lidar-mismatch", self.lidar_problem)
         record = self._answer(bus, mailbox, base, came, cloud.xyz, msg.header.stamp, where)
-        self._check_lidar(cloud)  # after the answer: its first call imports for a second or more
+        self._check_lidar_aside(cloud)
         return record
 
     def _answer(self, bus: Bus, mailbox: Mailbox, base: dict, came: float, xyz: np.ndarray, stamp,
@@ -280,6 +281,18 @@ class Worker:
             if trig.reason == "request":
                 trig.request()  # a blank scan is no attempt: the next one answers the request
             raise
+
+    def _check_lidar_aside(self, cloud) -> None:
+        """``_check_lidar`` in a thread of its own, one at a time: its first call imports for a second or more,
+        which the worker must not wait for (under load it answered 2 scans of 40 at 20 Hz)."""
+        if self._lidar_tries >= 3 or self._checking.locked():
+            return
+
+        def check() -> None:
+            with self._checking:
+                self._check_lidar(cloud)
+
+        threading.Thread(target=check, name="threedeg-ros2-lidar-check", daemon=True).start()
 
     def _check_lidar(self, cloud) -> None:
         """As ``run`` does: scans of another sensor than the database's are refused (the first scans that show a
