@@ -125,14 +125,6 @@ STYLED_WORLDS: list[tuple] = [
     ("winding-slam-14", "winding", 14, None, None, {"name": "slam", "voxel_m": 0.1}, "os0-64", "aerial", 2.0, 2.0),
     ("tiny-tunnel-voxel-15", "tiny-tunnel", 15, None, None, {"name": "voxel-centroid", "voxel_m": 0.25}, "vlp16",
      "ground", 3.0, 1.0),
-    ("cave-a-slam-16", "tiles/subt-cave/type_a", 16, 0.191, "y", {"name": "slam", "ghosts_per_100m": 1.0}, "vlp16",
-     "ground", 2.0, 2.0),
-    ("cave-a-voxel-17", "tiles/subt-cave/type_a", 17, 0.191, "y", {"name": "voxel-centroid", "voxel_m": 0.15},
-     "os1-128", "ground", 2.0, 1.0),
-    ("t-junction-voxel-20", "t-junction", 20, None, None, {"name": "voxel-centroid", "voxel_m": 0.05}, "os0-64",
-     "ground", 2.0, 1.0),
-    ("tiny-tunnel-slam-21", "tiny-tunnel", 21, None, None, {"name": "slam", "ghosts_per_100m": 3.0,
-     "unmapped_per_100m": 2.0}, "os1-128", "ground", 3.0, 1.0),
 ]
 
 
