@@ -22,7 +22,10 @@ the descriptor trained on CLASSIFIER_WORLDS too (`--with-classifier-worlds`), fr
 --epochs 6 --epochs-stage2 4 --lr 3e-4 --triplets 4096 --seed 5` (41 min; shipped 13 Dec); then, with the four
 `winding` worlds added to CLASSIFIER_WORLDS, `finetune --epochs 4 --epochs-stage2 4 --lr 3e-4 --triplets 4096
 --seed 8 --with-classifier-worlds` (30 min) and `finetune --epochs-stage2 5 --triplets 2048 --seed 10
---no-return-prob 0.5 --with-classifier-worlds` (9 min; anchors holed with blocks of no return, threedeg.train.augment).
+--no-return-prob 0.5 --with-classifier-worlds` (9 min; anchors holed with blocks of no return, threedeg.train.augment);
+then, with STYLED_WORLDS simulated (maps made as other tools make them, scans of four sensors off the route),
+`finetune --epochs 4 --epochs-stage2 3 --lr 3e-4 --triplets 4096 --seed 12 --no-return-prob 0.5
+--with-styled-worlds` (TRAIN_WORLDS and STYLED_WORLDS; 21 min of epochs on 2 shared cores; shipped 21 Dec).
 Each finetune ends by re-fitting the classifier (since 14 Dec with one holed copy of each image); the card says why
 it ships.
 The paper's networks for comparison: `train --variant 3deg --epochs 10 --epochs-stage2 3 --triplets 8192

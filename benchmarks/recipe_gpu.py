@@ -37,7 +37,8 @@ class Step:
     seed: int
     lr: float = 3e-4  # finetune's stage-1 rate (the first step: TrainConfig's)
     lr_stage2: float = 1e-4
-    classifier_worlds: bool = False  # finetune --with-classifier-worlds
+    classifier_worlds: bool = False  # finetune --with-classifier-worlds (as it was: without STYLED_WORLDS)
+    styled_worlds: bool = False  # finetune --with-styled-worlds
     no_return_prob: float | None = None
     first: bool = False  # `recipe.py train` from scratch, not a finetune
 
@@ -52,6 +53,7 @@ STEPS = [
     Step("6-continue", 6, 4, 4096, 5, classifier_worlds=True),
     Step("7-continue", 4, 4, 4096, 8, classifier_worlds=True),
     Step("8-holes", 0, 5, 2048, 10, classifier_worlds=True, no_return_prob=0.5),
+    Step("9-styled", 4, 3, 4096, 12, no_return_prob=0.5, styled_worlds=True),
 ]
 
 
@@ -94,9 +96,13 @@ def _config(step: Step, a):
 
 
 def _worlds(step: Step, data: Path) -> tuple[list[Path], list[Path]]:
-    from recipe import TRAIN_WORLDS, VAL_WORLDS, _present, classifier_train_dirs
+    from recipe import CLASSIFIER_SKIP, CLASSIFIER_WORLDS, STYLED_WORLDS, TRAIN_WORLDS, VAL_WORLDS, _present
 
-    train = classifier_train_dirs(data) if step.classifier_worlds else _present(data, TRAIN_WORLDS)
+    train = _present(data, [w for w in TRAIN_WORLDS if w[0] not in CLASSIFIER_SKIP] if step.classifier_worlds
+                     else TRAIN_WORLDS)
+    # Steps 4–8 were run before STYLED_WORLDS existed; only the last step trains on them.
+    train += _present(data, CLASSIFIER_WORLDS) if step.classifier_worlds else []
+    train += _present(data, STYLED_WORLDS) if step.styled_worlds else []
     return train, _present(data, VAL_WORLDS)
 
 

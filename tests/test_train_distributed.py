@@ -158,7 +158,7 @@ def test_gpu_recipe_checks_its_arguments_on_a_cpu_machine(world, tmp_path):
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--nproc" in r.stderr, r.stderr
     r = gpu("--nproc", "2", "--dry-run")
     plan = [json.loads(line) for line in r.stdout.splitlines()]
-    assert r.returncode == 0 and plan[0]["step"] == "1-train" and len(plan) == 8, r.stderr
+    assert r.returncode == 0 and plan[0]["step"] == "1-train" and len(plan) == 9, r.stderr
     # Batch 256 and 8 × the triplets of recipe.py's first step (4096 at batch 32), shared out among 2 processes.
     assert plan[0]["triplets_per_epoch"] == 8 * 4096 and plan[0]["steps_per_epoch_per_process"] == 64
     if torch.cuda.device_count() < 2:
