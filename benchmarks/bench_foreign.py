@@ -73,6 +73,8 @@ WORLDS: list[ForeignWorld] = [
                  query_offset_m=3.0, seed=34),
     ForeignWorld("gm-kum-default", "mines/gm-kum/GM-KUM.stl", {"name": "default"}, query_offset_m=3.0, seed=34,
                  note="control: gm-kum-slam's world and queries, today's simulated map"),
+    ForeignWorld("gm-kum-scanned", "mines/gm-kum/GM-KUM.stl", {"name": "scanned"}, query_offset_m=3.0, seed=37,
+                 note="the mesh's surface sampled as a survey scan (8 cm, uneven, 1 cm noise): an open scanned map"),
     ForeignWorld("pittsburgh-voxel-5m", "mines/pittsburgh/pittsburgh_mine.dae", {"name": "voxel-centroid",
                  "voxel_m": 0.25}, query_offset_m=5.0, spacing_m=5.0, seed=35,
                  note="room and pillar: aliasing; places 5 m apart"),

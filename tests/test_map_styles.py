@@ -153,8 +153,29 @@ def test_scanned_style_keeps_the_scanned_points_as_the_map(tmp_path):
     seq = Sequence.open(out)
     assert np.array_equal(seq.map.xyz, pts) and np.array_equal(seq.map.fields["intensity"], inten)
     assert len(seq) == 3 and all(len(seq.scan(i)) > 1000 for i in range(3))  # rendered from the splats
-    with pytest.raises(InputError, match="point-map"):
-        simulate_sequence("t-junction", tmp_path / "bad", seed=0, lidar=FAST_LIDAR, map_style="scanned")
+
+
+def test_scanned_style_of_a_mesh_world_samples_its_surface(tmp_path):
+    """A mesh world's scanned map: points on the surface within the range noise (1 cm: 99 % within 4 cm), about
+    SURVEY_SPACING_M apart on average (uneven coverage keeps 40–100 % of each patch)."""
+    from threedeg.sim.map_styles import SURVEY_SPACING_M
+    from threedeg.sim.worlds import load_world
+
+    out = simulate_sequence("t-junction", tmp_path / "seq", seed=0, lidar=FAST_LIDAR, spacing=2.0, queries=3,
+                            map_style="scanned", query_offset_m=1.0)
+    seq, mesh = Sequence.open(out), load_world("t-junction", seed=0).mesh
+    n_full = mesh.area / SURVEY_SPACING_M ** 2
+    assert 0.4 * n_full < len(seq.map.xyz) < 1.0 * n_full
+    sample = seq.map.xyz[np.random.default_rng(0).choice(len(seq.map.xyz), 2000, replace=False)]
+    # Distance to the surface: the exact distance to each of the 64 triangles with the nearest centroids.
+    from scipy.spatial import cKDTree
+
+    _, tri = cKDTree(mesh.triangles_center).query(sample, k=64)
+    pts = np.repeat(sample.astype(np.float64), 64, axis=0)
+    on = trimesh.triangles.closest_point(mesh.triangles[tri.ravel()], pts)
+    dist = np.linalg.norm(on - pts, axis=1).reshape(-1, 64).min(axis=1)
+    assert np.quantile(dist, 0.99) < 0.04 and len(seq) == 3
+    assert json.loads((out / "meta.json").read_text())["map"]["style"]["survey_spacing_m"] == SURVEY_SPACING_M
 
 
 def test_bad_map_style_options_are_one_line_errors():

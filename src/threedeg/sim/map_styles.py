@@ -10,8 +10,10 @@
   slam            as voxel-centroid, from poses that drift: a smooth drift field over the world (translation
                   and yaw, ``--drift`` m per m and ``--drift-deg`` ° per m at most along the mapping route) and
                   motion blur (the part ``--blur`` of each sweep's motion left uncorrected by de-skewing)
-  scanned         point-map worlds (.pcd) only: the map is the scanned points themselves; queries are ray-cast
-                  against the surface splatted from them (mesh_world.splat_points), not cut from the points
+  scanned         point-map worlds (.pcd): the map is the scanned points themselves; queries are ray-cast
+                  against the surface splatted from them (mesh_world.splat_points), not cut from the points.
+                  Mesh worlds: the map is the surface sampled as a survey scan leaves it (about ``--map-voxel``
+                  apart, default 8 cm, uneven by patch, 1 cm noise); queries are ray-cast against the mesh
 
 Options of the non-default styles: ``--ghosts N`` people and vehicles per 100 m of route (cylinders and boxes
 swept along short paths while the map is made: in the map, not in the query scans); ``--unmapped N`` patches
@@ -123,6 +125,23 @@ def _check(s: MapStyle) -> None:
         raise InputError("--ghosts and --unmapped need --map-style voxel-centroid, slam or scanned")
     if s.name == "scanned" and s.ghosts_per_100m > 0:
         raise InputError("--ghosts cannot be added to a scanned map (its points are the scan's own)")
+
+
+# A scanned map's point spacing when a mesh world is sampled as one (the real Jinchuan scan: ~8 cm between points).
+SURVEY_SPACING_M = 0.08
+SURVEY_NOISE_M = 0.01
+
+
+def surface_scan(mesh, rng: np.random.Generator, spacing_m: float) -> PointCloud:
+    """A mesh's surface as a scanned point map: points at about ``spacing_m`` apart, uneven (a survey's density
+    falls with range), with range noise; its intensity field left out (the mesh has none)."""
+    import trimesh
+
+    count = int(mesh.area / spacing_m ** 2)
+    pts, faces = trimesh.sample.sample_surface(mesh, count, seed=int(rng.integers(2 ** 31)))
+    keep = rng.random(len(pts)) < rng.uniform(0.4, 1.0, size=len(mesh.faces))[faces]  # uneven coverage by patch
+    pts = pts[keep] + rng.normal(0.0, SURVEY_NOISE_M, size=(int(keep.sum()), 3))
+    return PointCloud(pts.astype(np.float32), {})
 
 
 # ---------------------------------------------------------------------------------------------- voxel map
@@ -367,12 +386,14 @@ def build_styled_map(style: MapStyle, world, farm, map_poses: np.ndarray, map_t:
     drift = drift_of(style, seed, map_poses)
     if style.name == "scanned":
         src = world.mesh.metadata.get("source_points")
-        if src is None:
-            raise InputError(f"{world.name}: --map-style scanned needs a point-map world (.pcd)")
-        xyz = np.asarray(src, dtype=np.float32)
-        inten = world.mesh.metadata.get("source_intensity")
-        fields = {"intensity": np.asarray(inten, dtype=np.float32)} if inten is not None else {}
-        cloud = PointCloud(xyz, fields)
+        if src is None:  # a mesh world: its surface sampled as a survey scanner leaves it
+            info["survey_spacing_m"] = style.voxel_m or SURVEY_SPACING_M
+            cloud = surface_scan(world.mesh, streams[3], info["survey_spacing_m"])
+        else:
+            xyz = np.asarray(src, dtype=np.float32)
+            inten = world.mesh.metadata.get("source_intensity")
+            fields = {"intensity": np.asarray(inten, dtype=np.float32)} if inten is not None else {}
+            cloud = PointCloud(xyz, fields)
     else:
         ghosts = make_ghosts(streams[0], map_poses, map_t, style.ghosts_per_100m, route_m, floor_z)
         info["ghosts"] = [g.to_dict() for g in ghosts]
