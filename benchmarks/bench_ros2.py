@@ -37,17 +37,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-
-def rss_mib(pid: int) -> tuple[float, float]:
-    """(VmRSS, VmHWM) of a process in MiB."""
-    fields = {}
-    with open(f"/proc/{pid}/status") as f:
-        for line in f:
-            if line.startswith(("VmRSS:", "VmHWM:")):
-                key, val = line.split(":")
-                fields[key] = int(val.split()[0]) / 1024
-    return round(fields.get("VmRSS", 0.0), 1), round(fields.get("VmHWM", 0.0), 1)
+from bench_stream import rss_mib  # the benchmarks folder is the script's own (sys.path[0])
 
 
 def prepare(work: Path, world: str, queries: int, seq_dir: Path | None = None, db: Path | None = None):

@@ -138,29 +138,15 @@ STYLED_QUERIES = 400
 
 def simulate_styled(data: Path, worlds=STYLED_WORLDS, log=print, data_root: Path | None = None) -> list[Path]:
     """Simulate each styled world into data/<name> (folders already there are kept; missing sources skipped)."""
-    from threedeg.errors import InputError
-    from threedeg.sim import WORLD_PRESETS, shared_world, simulate_sequence
     from threedeg.sim.map_styles import resolve_map_style
 
     out = []
     for name, world, seed, scale, up_axis, style, lidar, platform, offset, spacing in worlds:
-        folder = data / name
-        if not (folder / "meta.json").exists():
-            source = shared_world(world, data_root)
-            if world not in WORLD_PRESETS and not Path(source).exists():
-                log(f"skip {name}: {source} not found (--data-root or $THREEDEG_DATA)")
-                continue
-            t0 = time.perf_counter()
-            kw = dict(style)
-            try:
-                simulate_sequence(source, folder, seed=seed, scale=scale, up_axis=up_axis, lidar=lidar,
-                                  platform=platform, spacing=spacing, query_offset_m=offset, queries=STYLED_QUERIES,
-                                  map_style=resolve_map_style(kw.pop("name"), **kw))
-            except InputError as exc:
-                log(f"skip {name}: {exc}")
-                continue
-            log(f"{name}: {time.perf_counter() - t0:.0f} s")
-        out.append(folder)
+        kw = dict(style)
+        folder = _simulate_one(data / name, world, data_root, log, seed=seed, scale=scale, up_axis=up_axis,
+                               lidar=lidar, platform=platform, spacing=spacing, query_offset_m=offset,
+                               queries=STYLED_QUERIES, map_style=resolve_map_style(kw.pop("name"), **kw))
+        out += [folder] if folder is not None else []
     return out
 
 
@@ -175,27 +161,33 @@ def classifier_train_dirs(data: Path) -> list[Path]:
 def simulate_all(data: Path, worlds, log=print, data_root: Path | None = None) -> list[Path]:
     """Simulate each world into data/<name> (folders already there are kept); worlds whose source file is
     missing from the shared data folder are skipped with a line."""
-    from threedeg.errors import InputError
-    from threedeg.sim import WORLD_PRESETS, shared_world, simulate_sequence
-
     out = []
     for name, world, seed, *mesh in worlds:
         scale, up_axis = mesh if mesh else (None, None)
-        folder = data / name
-        if not (folder / "meta.json").exists():
-            source = shared_world(world, data_root)
-            if world not in WORLD_PRESETS and not Path(source).exists():
-                log(f"skip {name}: {source} not found (--data-root or $THREEDEG_DATA)")
-                continue
-            t0 = time.perf_counter()
-            try:
-                simulate_sequence(source, folder, seed=seed, scale=scale, up_axis=up_axis)
-            except InputError as exc:  # a world the simulator cannot use (yet): leave it out, say so
-                log(f"skip {name}: {exc}")
-                continue
-            log(f"{name}: {time.perf_counter() - t0:.0f} s")
-        out.append(folder)
+        folder = _simulate_one(data / name, world, data_root, log, seed=seed, scale=scale, up_axis=up_axis)
+        out += [folder] if folder is not None else []
     return out
+
+
+def _simulate_one(folder: Path, world: str, data_root: Path | None, log, **options) -> Path | None:
+    """One world simulated into ``folder`` unless it is there already; None (with a line) when it cannot be."""
+    from threedeg.errors import InputError
+    from threedeg.sim import WORLD_PRESETS, shared_world, simulate_sequence
+
+    if (folder / "meta.json").exists():
+        return folder
+    source = shared_world(world, data_root)
+    if world not in WORLD_PRESETS and not Path(source).exists():
+        log(f"skip {folder.name}: {source} not found (--data-root or $THREEDEG_DATA)")
+        return None
+    t0 = time.perf_counter()
+    try:
+        simulate_sequence(source, folder, **options)
+    except InputError as exc:  # a world the simulator cannot use (yet): leave it out, say so
+        log(f"skip {folder.name}: {exc}")
+        return None
+    log(f"{folder.name}: {time.perf_counter() - t0:.0f} s")
+    return folder
 
 
 def ship(model_dir: Path, why: str) -> Path:
