@@ -174,9 +174,10 @@ def simulate(
     map_style: str = typer.Option("default", "--map-style",
                                   help="How the map is made: default, voxel-centroid (FAST-LIO / LIO-SAM map "
                                        "saving), slam (drifting poses, motion blur) or scanned (a .pcd's own "
-                                       "points)."),
+                                       "points; a mesh's surface sampled as a survey scan)."),
     map_voxel: float | None = typer.Option(None, "--map-voxel",
-                                           help="Map voxel size, m (default 0.1; voxel-centroid and slam 0.2)."),
+                                           help="Map voxel size, m (default 0.1; voxel-centroid and slam 0.2); "
+                                                "scanned meshes: point spacing (0.08)."),
     drift: float | None = typer.Option(None, help="slam: largest translation drift per metre travelled (0.03)."),
     drift_deg: float | None = typer.Option(None, "--drift-deg", help="slam: largest yaw drift, ° per metre (0.1)."),
     blur: float | None = typer.Option(None, help="slam: share of each sweep's motion left as blur (0.5)."),
