@@ -125,9 +125,7 @@ def check_fov(lidar: LidarModel, model, min_overlap: float) -> None:
     """Refuse a scan LiDAR whose vertical FOV the model's image barely covers; accept (adapt) otherwise:
     scans are projected into the model's own image, so only the shared part of the FOV is used."""
     spec = model.spec
-    lo = max(lidar.fov_down_deg, spec.fov_down_deg)
-    hi = min(lidar.fov_up_deg, spec.fov_up_deg)
-    share = max(0.0, hi - lo) / (spec.fov_up_deg - spec.fov_down_deg)
+    share = spec.fov_share(lidar)
     if share < min_overlap:
         raise InputError(
             f"LiDAR '{lidar.name}' ({lidar.fov_down_deg:+.1f}°…{lidar.fov_up_deg:+.1f}°) covers only "

@@ -55,6 +55,11 @@ class RangeImageSpec:
         return cls(len(elev), cols or lidar.columns, float(elev[-1] - half), float(elev[0] + half),
                    lidar.range_min_m, lidar.range_max_m, tuple(float(e) for e in elev))
 
+    def fov_share(self, lidar: LidarModel) -> float:
+        """The share of this image's vertical FOV that ``lidar``'s beams cover (0–1)."""
+        lo, hi = max(lidar.fov_down_deg, self.fov_down_deg), min(lidar.fov_up_deg, self.fov_up_deg)
+        return max(0.0, hi - lo) / (self.fov_up_deg - self.fov_down_deg)
+
     @property
     def shape(self) -> tuple[int, int]:
         return (self.rows, self.cols)

@@ -69,16 +69,13 @@ def open_training_sequence(root: Path) -> Sequence:
     return seq
 
 
-def check_lidar(seq: Sequence, lidar: LidarModel, what: str = "the model", min_overlap: float | None = None) -> None:
+def check_lidar(seq: Sequence, lidar: LidarModel, what: str = "the model") -> None:
     """Accept a sequence of another LiDAR whose vertical FOV the model's image covers well enough: its scans and
     submaps are projected into the model's image, as the database does at run time (one model, 16–128 beams)."""
     if seq.lidar.matches(lidar):
         return
-    spec = RangeImageSpec.beams(lidar, 360)
-    need = BuildConfig.min_fov_overlap if min_overlap is None else min_overlap
-    lo, hi = max(seq.lidar.fov_down_deg, spec.fov_down_deg), min(seq.lidar.fov_up_deg, spec.fov_up_deg)
-    share = max(0.0, hi - lo) / (spec.fov_up_deg - spec.fov_down_deg)
-    if share < need:
+    share = RangeImageSpec.beams(lidar).fov_share(seq.lidar)  # the model's image: one row per beam of its LiDAR
+    if share < BuildConfig.min_fov_overlap:
         raise InputError(f"{seq.root / 'meta.json'}: data recorded with LiDAR '{seq.lidar.name}' "
                          f"({seq.lidar.fov_down_deg:+.1f}°…{seq.lidar.fov_up_deg:+.1f}°) covers only "
                          f"{100 * share:.0f}% of the vertical FOV of {what} ('{lidar.name}')")
