@@ -608,10 +608,10 @@ def cmd_locate(scan: Path, db: Path, top_k: int = 10, json_out: bool = False, co
     shown = detect_lidar_or_none([cloud])
     database = PlaceDatabase.load(db, lidar=shown if shown is not None and shown.name in PRESETS else None)
     result = Relocalizer(database, settings).locate(cloud.xyz, top_k=top_k, source=str(scan))
-    if rerun is not None or rerun_spawn:
-        from threedeg.viz import recording
+    from threedeg.viz import recording
 
-        with recording(rerun, rerun_spawn, database) as rec:
+    with recording(rerun, rerun_spawn, database) as rec:  # None unless --rerun / --rerun-spawn
+        if rec is not None:
             rec.log_answer(0, None, cloud.xyz, result)
     if json_out:
         print(json.dumps(result.to_json()))
