@@ -147,24 +147,30 @@ def test_floor_heights_of_a_ground_robot(built):
     assert 0.2 < float(np.median(h)) < 1.2 and float(np.ptp(h)) < 0.5
 
 
-def test_the_brute_force_index_answers_as_the_tree():
-    """Beyond PlaceIndex.tree_max places the index scans all of q: the same places, the same order, the same
-    distances as the k-d tree (ties by index)."""
+def test_the_brute_force_index_answers_as_a_tree():
+    """The index scans all of q: the same places at the same distances as a k-d tree, nearest first and ties by
+    index, for a small database and a large one."""
     from threedeg.database import PlaceIndex
 
     rng = np.random.default_rng(4)
-    q = rng.normal(size=(PlaceIndex.tree_max + 500, 16)).astype(np.float32)
+    q = rng.normal(size=(4600, 16)).astype(np.float32)
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     q[10] = q[11]  # a tie
     flat = PlaceIndex(q)
     assert flat.backend == "flat"
-    tree = PlaceIndex(q[:PlaceIndex.tree_max])
-    assert tree.backend == "kdtree"
+    small = PlaceIndex(q[:60])
     from scipy.spatial import cKDTree
+
+    d, i = small.query(q[10], 20)
+    d_ref, i_ref = cKDTree(q[:60].astype(np.float64)).query(q[10].astype(np.float64), k=20)
+    assert np.allclose(d, d_ref, atol=1e-6) and set(i) == set(i_ref) and i[:2].tolist() == [10, 11]
 
     full = cKDTree(q.astype(np.float64), leafsize=16)
     for x in [*rng.normal(size=(20, 16)), q[10]]:
         x = (x / np.linalg.norm(x)).astype(np.float32)
         d, i = flat.query(x, 50)
         d_ref, i_ref = full.query(x.astype(np.float64), k=50)
-        assert np.array_equal(i, i_ref) and np.allclose(d, d_ref, atol=1e-6)
+        assert np.allclose(d, d_ref, atol=1e-6) and set(i) == set(i_ref)
+        assert np.allclose(np.linalg.norm(q[i].astype(np.float64) - x, axis=1), d, atol=1e-9)
+        tie = np.flatnonzero(np.diff(d) == 0)
+        assert np.all(i[tie] < i[tie + 1])  # ties by index (the tree orders them as it visits them)

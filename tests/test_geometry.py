@@ -26,3 +26,23 @@ def test_pose_error_is_translation_and_angle():
     b[:3, :3] = Rotation.from_euler("z", 30, degrees=True).as_matrix()
     dt, dr = pose_error(b, a)
     assert dt == pytest.approx(5.0) and dr == pytest.approx(30.0)
+
+
+def test_quaternions_match_scipy_and_round_trip():
+    """matrix_to_quat / quat_to_matrix (numpy, so a cold locate needs no scipy.spatial) against scipy's Rotation,
+    near 0° and 180° about each axis included; w ≥ 0 as TUM rows are written."""
+    from threedeg.geometry import matrix_to_quat, quat_to_matrix
+
+    edge = Rotation.from_rotvec(np.array([[np.pi, 0, 0], [0, np.pi, 0], [0, 0, np.pi], [0, 0, 0],
+                                          [np.pi - 1e-9, 0, 0], [1e-9, 0, 0], [1, 1, 1]]))
+    R = np.concatenate([Rotation.random(500, random_state=7).as_matrix(), edge.as_matrix()])
+    q = matrix_to_quat(R)
+    ref = Rotation.from_matrix(R).as_quat()
+    ref[ref[:, 3] < 0] *= -1.0
+    same_sign = np.abs(q - ref).max(axis=1)
+    flipped = np.abs(q + ref).max(axis=1)  # w = 0 exactly: both signs are the same rotation
+    assert np.all(np.minimum(same_sign, flipped) < 1e-12)
+    assert np.all(q[:, 3] >= 0)
+    assert np.allclose(quat_to_matrix(q), R, atol=1e-12)
+    assert np.allclose(quat_to_matrix(ref * 3.0), R, atol=1e-12)  # unnormalized input is normalized
+    assert matrix_to_quat(np.eye(3)).tolist() == [0.0, 0.0, 0.0, 1.0]

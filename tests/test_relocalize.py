@@ -64,6 +64,31 @@ def test_registration_recovers_a_perturbed_seed(hand_world):
         assert out.verification.accepted, out.verification
 
 
+def test_nearest_map_points_within_a_bound_are_exact(hand_world):
+    """PreparedMap.nearest (small_gicp's k-d tree behind a cell lookup that drops points far from the map) gives
+    the distances and indices of scipy's bounded k-d tree query, for points on, near and far from the walls."""
+    from scipy.spatial import cKDTree
+
+    prepared, _ = hand_world
+    rng = np.random.default_rng(8)
+    on = prepared.points[rng.integers(0, len(prepared), 3000)]
+    pts = np.concatenate([on + rng.normal(0, 0.3, on.shape), on + rng.normal(0, 2.0, on.shape),
+                          rng.uniform(-20, 80, (2000, 3))])
+    ref = cKDTree(prepared.points)
+    for bound in (0.3, 0.6, 1.5, np.inf):
+        d, plane, idx = prepared.nearest(pts, bound)
+        d_ref, _idx_ref = ref.query(pts, k=1, distance_upper_bound=bound)
+        found = np.isfinite(d_ref)
+        assert np.array_equal(np.isfinite(d), found) and np.array_equal(np.isfinite(plane), found)
+        assert np.allclose(d[found], d_ref[found], atol=1e-9)
+        # the same point, or a tie at the same distance
+        assert np.allclose(np.linalg.norm(prepared.points[idx[found]] - pts[found], axis=1), d_ref[found],
+                           atol=1e-9)
+        assert np.all(idx[~found] == len(prepared))
+        if np.isfinite(bound):
+            assert 0.2 < found.mean() < 0.9  # the sample holds points within and beyond the bound
+
+
 def test_verification_rejects_a_wrong_place(hand_world):
     prepared, sensor = hand_world
     scan = prepare_scan(sensor.submap(yaw_pose(0.0, (30.0, 0.0, 0.0))))

@@ -160,7 +160,7 @@ def config():
 @app.command()
 def simulate(
     world: str = typer.Argument(
-        ..., help="Built-in preset (tunnel, mine, corridor, tiny-tunnel, t-junction, winding), a mesh file "
+        ..., help="Built-in preset (tunnel, mine, mine-large, corridor, tiny-tunnel, t-junction, winding), a mesh file "
         "(.stl .obj .ply .dae), a point map (.pcd) or a folder of cave tiles."
     ),
     out: Path = typer.Option(..., "--out", help="Sequence folder to write."),

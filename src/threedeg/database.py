@@ -30,7 +30,6 @@ from pathlib import Path
 
 import numpy as np
 import small_gicp
-from scipy.spatial import cKDTree
 
 from threedeg import __version__
 from threedeg.config import BuildConfig
@@ -91,6 +90,8 @@ def _check_build_size(model, positions: np.ndarray) -> None:
 def _check_places_in_map(points: np.ndarray, positions: np.ndarray, radius_m: float) -> None:
     """Refuse a trajectory that does not lie in the map (another frame, other units): its places would be
     empty images. A place is empty when no map point lies within the crop radius of it."""
+    from scipy.spatial import cKDTree  # build only: scipy.spatial is a third of a second of a cold locate
+
     from threedeg.partition import voxel_downsample
 
     coarse = voxel_downsample(points, 1.0)  # the test is to the crop radius: a 1 m grid is exact enough
@@ -155,16 +156,15 @@ def load_model(path: str | Path | None):
 
 
 class PlaceIndex:
-    """Nearest places in descriptor space, exact: a scipy k-d tree over q for small sets, a brute-force scan
-    beyond (a k-d tree in 64 dimensions visits most of its leaves: 24 ms a query for 10⁵ places against ~3 ms
-    for one matrix product, benchmarks/bench_scaling.py), faiss for very large sets when installed."""
+    """Nearest places in descriptor space, exact: a brute-force scan (a k-d tree in 64 dimensions visits most
+    of its leaves: 24 ms a query for 10⁵ places against ~3 ms for one matrix product, benchmarks/bench_scaling.py;
+    for a few thousand places either takes well under a millisecond), faiss for very large sets when installed."""
 
-    tree_max = 4096  # up to this many places the tree is the faster one
-    rerank = 32  # the brute-force scan's float32 shortlist is this much longer than k, then ranked exactly
+    rerank = 32  # the scan's float32 shortlist is this much longer than k, then ranked exactly
 
     def __init__(self, q: np.ndarray, backend: str = "auto"):
         self.q = np.ascontiguousarray(q, dtype=np.float32)
-        self.backend = "kdtree" if len(self.q) <= self.tree_max else "flat"
+        self.backend = "flat"
         if backend in ("auto", "faiss") and len(q) > 200_000:
             try:
                 import faiss  # optional extra
@@ -175,9 +175,7 @@ class PlaceIndex:
             except ImportError:
                 if backend == "faiss":
                     raise InputError("faiss is not installed (pip install 'threedeg[faiss]')") from None
-        if self.backend == "kdtree":
-            self._tree = cKDTree(self.q, leafsize=16)
-        elif self.backend == "flat":
+        if self.backend == "flat":
             self._norms = np.einsum("ij,ij->i", self.q, self.q)
 
     def query(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -187,15 +185,12 @@ class PlaceIndex:
         if self.backend == "faiss":
             d2, idx = self._faiss.search(q.reshape(1, -1), k)
             return np.sqrt(np.maximum(d2[0], 0)), idx[0].astype(np.int64)
-        if self.backend == "flat":
-            approx = self._norms - 2.0 * (self.q @ q)  # ‖x‖² − 2 q·x: the order of ‖q − x‖²
-            m = min(len(approx), k + self.rerank)
-            short = np.argpartition(approx, m - 1)[:m]
-            d = np.linalg.norm(self.q[short].astype(np.float64) - q.astype(np.float64), axis=1)
-            order = np.lexsort((short, d))[:k]  # exact distances; ties by index, as the tree breaks them
-            return d[order], short[order].astype(np.int64)
-        d, idx = self._tree.query(q, k=k)
-        return np.atleast_1d(d).astype(np.float64), np.atleast_1d(idx).astype(np.int64)
+        approx = self._norms - 2.0 * (self.q @ q)  # ‖x‖² − 2 q·x: the order of ‖q − x‖²
+        m = min(len(approx), k + self.rerank)
+        short = np.argpartition(approx, m - 1)[:m]
+        d = np.linalg.norm(self.q[short].astype(np.float64) - q.astype(np.float64), axis=1)
+        order = np.lexsort((short, d))[:k]  # exact distances; ties by index, as a k-d tree breaks them
+        return d[order], short[order].astype(np.int64)
 
 
 class PlaceDatabase:

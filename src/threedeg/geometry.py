@@ -1,18 +1,21 @@
-"""SE(3)/SO(3) helpers over scipy.spatial.transform (no hand-written quaternions).
+"""SE(3)/SO(3) helpers in numpy.
 
-A pose is a 4x4 homogeneous matrix ``T_map_sensor``: it maps sensor-frame points into the map.
+A pose is a 4x4 homogeneous matrix ``T_map_sensor``: it maps sensor-frame points into the map. Quaternions are
+(x, y, z, w), scalar last, as in TUM files and ROS messages. scipy.spatial is not imported here: it costs a
+third of a second of every process's start (it pulls in scipy.sparse and scipy.linalg), and a cold ``locate``
+needs only these few formulas.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 
-def make_pose(rotation: np.ndarray | Rotation | None = None, translation=None) -> np.ndarray:
+def make_pose(rotation=None, translation=None) -> np.ndarray:
+    """A pose from a 3x3 rotation matrix (or anything with ``as_matrix()``, e.g. scipy's Rotation)."""
     T = np.eye(4)
     if rotation is not None:
-        T[:3, :3] = rotation.as_matrix() if isinstance(rotation, Rotation) else np.asarray(rotation)
+        T[:3, :3] = rotation.as_matrix() if hasattr(rotation, "as_matrix") else np.asarray(rotation)
     if translation is not None:
         T[:3, 3] = np.asarray(translation, dtype=float)
     return T
@@ -73,7 +76,7 @@ def pose_from_tum(values: np.ndarray) -> np.ndarray:
     """(tx, ty, tz, qx, qy, qz, qw) rows → (N, 4, 4) poses."""
     values = np.atleast_2d(values)
     T = np.tile(np.eye(4), (len(values), 1, 1))
-    T[:, :3, :3] = Rotation.from_quat(values[:, 3:7]).as_matrix()
+    T[:, :3, :3] = quat_to_matrix(values[:, 3:7])
     T[:, :3, 3] = values[:, :3]
     return T
 
@@ -81,9 +84,56 @@ def pose_from_tum(values: np.ndarray) -> np.ndarray:
 def pose_to_tum(T: np.ndarray) -> np.ndarray:
     """(N, 4, 4) poses → (N, 7) rows tx ty tz qx qy qz qw (qw ≥ 0)."""
     T = np.asarray(T).reshape(-1, 4, 4)
-    q = Rotation.from_matrix(T[:, :3, :3]).as_quat()
+    return np.hstack([T[:, :3, 3], matrix_to_quat(T[:, :3, :3])])
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(..., 4) quaternions (x, y, z, w), normalized here → (..., 3, 3) rotation matrices."""
+    q = np.asarray(q, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = np.moveaxis(q, -1, 0)
+    R = np.empty((*q.shape[:-1], 3, 3))
+    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    R[..., 0, 1] = 2 * (x * y - z * w)
+    R[..., 0, 2] = 2 * (x * z + y * w)
+    R[..., 1, 0] = 2 * (x * y + z * w)
+    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    R[..., 1, 2] = 2 * (y * z - x * w)
+    R[..., 2, 0] = 2 * (x * z - y * w)
+    R[..., 2, 1] = 2 * (y * z + x * w)
+    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+def matrix_to_quat(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices → (..., 4) unit quaternions (x, y, z, w) with w ≥ 0. Each is solved from the
+    largest of 1 + trace and the diagonal's 1 + 2 R_ii − trace (Shepperd), so no division is by a small number."""
+    R = np.asarray(R, dtype=np.float64)
+    shape = R.shape[:-2]
+    R = R.reshape(-1, 3, 3)
+    tr = np.trace(R, axis1=1, axis2=2)
+    d = np.stack([R[:, 0, 0], R[:, 1, 1], R[:, 2, 2], tr], axis=1)
+    big = np.argmax(np.hstack([2 * d[:, :3] - tr[:, None], tr[:, None]]), axis=1)
+    q = np.empty((len(R), 4))
+    for case in range(4):
+        m = big == case
+        if not m.any():
+            continue
+        r = R[m]
+        if case == 3:  # w largest
+            q[m, 3] = 1 + tr[m]
+            q[m, 0] = r[:, 2, 1] - r[:, 1, 2]
+            q[m, 1] = r[:, 0, 2] - r[:, 2, 0]
+            q[m, 2] = r[:, 1, 0] - r[:, 0, 1]
+        else:
+            i, j, k = case, (case + 1) % 3, (case + 2) % 3
+            q[m, i] = 1 + 2 * r[:, i, i] - tr[m]
+            q[m, j] = r[:, j, i] + r[:, i, j]
+            q[m, k] = r[:, k, i] + r[:, i, k]
+            q[m, 3] = r[:, k, j] - r[:, j, k]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
     q[q[:, 3] < 0] *= -1.0
-    return np.hstack([T[:, :3, 3], q])
+    return q.reshape((*shape, 4))
 
 
 def yaw_of(T: np.ndarray) -> float:
@@ -145,6 +195,8 @@ def pose_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
 
 def interpolate_poses(times: np.ndarray, poses: np.ndarray, query_times: np.ndarray) -> np.ndarray:
     """SE(3) interpolation: slerp on rotations, linear on translations. Query times must lie in range."""
+    from scipy.spatial.transform import Rotation, Slerp  # bag import and simulation only
+
     times = np.asarray(times, dtype=float)
     query_times = np.asarray(query_times, dtype=float)
     slerp = Slerp(times, Rotation.from_matrix(poses[:, :3, :3]))

@@ -14,7 +14,6 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree  # only to measure the map's point spacing
 
 from threedeg.lidar import LidarModel
 from threedeg.projection import RangeImageSpec, degrees_in_place, nearest_per_pixel, nearest_row, row_grid
@@ -116,6 +115,8 @@ def map_point_spacing(points: np.ndarray, sample: int = 2000, seed: int = 0) -> 
         return 0.0
     rng = np.random.default_rng(seed)
     probe = points[rng.choice(len(points), min(sample, len(points)), replace=False)]
+    from scipy.spatial import cKDTree  # build only: scipy.spatial is a third of a second of a cold locate
+
     # An unbalanced, uncompacted tree with 64-point leaves builds 3.3x faster (82 vs 276 ms for 785k points;
     # its 2000 queries stay ~6 ms) and answers the same: a nearest-neighbour distance does not depend on how
     # the space was split.

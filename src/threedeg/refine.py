@@ -23,7 +23,6 @@ from functools import cached_property
 
 import numpy as np
 import small_gicp
-from scipy.spatial import cKDTree
 
 from threedeg.geometry import pose_error as relative_pose_error  # noqa: F401 (the name its callers use)
 
@@ -151,7 +150,6 @@ class PreparedMap:
                                                 max(config.num_threads, os.cpu_count() or 1))
         self._points = np.ascontiguousarray(self.cloud.points()[:, :3])
         self._normals = np.ascontiguousarray(self.cloud.normals()[:, :3])
-        self.scipy_tree = cKDTree(self._points, leafsize=16, balanced_tree=False, compact_nodes=False)
         self._voxelmaps: dict[float, small_gicp.GaussianVoxelMap] = {}
         self._near_grids: dict[float, NearMapGrid] = {}
 
@@ -177,11 +175,11 @@ class PreparedMap:
         for r in self.config.vgicp_resolutions_m:
             self.voxelmap(r)
 
-    def near_grid(self, radius_m: float) -> NearMapGrid:
-        """The "near the map" grid for ``radius_m`` (built on first use, then kept)."""
-        key = round(float(radius_m), 6)
+    def near_grid(self, radius_m: float, cover: bool = False) -> NearMapGrid:
+        """The "near the map" grid for ``radius_m`` (built on first use, then kept); ``cover``: NearMapGrid's."""
+        key = (round(float(radius_m), 6), cover)
         if key not in self._near_grids:
-            self._near_grids[key] = NearMapGrid(self._points, radius_m)
+            self._near_grids[key] = NearMapGrid(self._points, radius_m, cover)
         return self._near_grids[key]
 
     def nearest_distances(self, points_map: np.ndarray, upper_bound_m: float = np.inf
@@ -195,9 +193,17 @@ class PreparedMap:
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``nearest_distances`` and the index of each point's nearest map point (len(self) where none)."""
         pts = np.asarray(points_map, dtype=np.float64).reshape(-1, 3)
-        # scipy's tree with an upper bound gives up early on points far from the map (most points of a
-        # wrong seed), which small_gicp's nearest-neighbour search cannot.
-        d, idx = self.scipy_tree.query(pts, k=1, distance_upper_bound=upper_bound_m)
+        d = np.full(len(pts), np.inf)
+        idx = np.full(len(pts), len(self._points), dtype=np.int64)
+        # small_gicp's search has no upper bound: the points of a wrong seed far from every map point (most of
+        # them) are dropped first by one cell lookup, which never drops a point within the bound.
+        ask = (np.flatnonzero(self.near_grid(upper_bound_m, cover=True).contains(pts))
+               if np.isfinite(upper_bound_m) else np.arange(len(pts)))
+        if len(ask):
+            k, sq = self.tree.batch_nearest_neighbor_search(np.ascontiguousarray(pts[ask]), self.config.num_threads)
+            k, dist = np.asarray(k, dtype=np.int64), np.sqrt(np.asarray(sq, dtype=np.float64))
+            ok = (k >= 0) & (dist <= upper_bound_m)
+            d[ask[ok]], idx[ask[ok]] = dist[ok], k[ok]
         found = np.isfinite(d)
         plane = np.full(len(pts), np.inf)
         j = idx[found]
@@ -219,18 +225,23 @@ class NearMapGrid:
     an upper bound took 7 ms for the 30 seeds of a typical query and 60 ms when the search widened
     (bench_engine.py, tunnel world), the lookup well under 1 ms. Dense bits over the map's bounding box
     when that is small (a tunnel: a few MB), else sorted cell keys and a binary search.
+
+    With ``cover`` the grid is a superset instead: cells of ``radius_m`` and each occupied cell's 26 neighbours
+    marked, so every point within radius_m of a map point is in a marked cell (its cell index differs from that
+    point's by at most one on each axis); points up to 2√3 radius_m away may be marked too.
     """
 
     dense_limit_cells = 1 << 28  # 32 MB of bits
 
-    def __init__(self, points: np.ndarray, radius_m: float):
+    def __init__(self, points: np.ndarray, radius_m: float, cover: bool = False):
         self.radius_m = float(radius_m)
-        self.cell = self.radius_m / 2.0
+        self.cell = self.radius_m if cover else self.radius_m / 2.0
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        reach = 2  # cells: centre distance ≤ radius_m = 2 cells
+        reach = 1 if cover else 2  # cells: centre distance ≤ radius_m = 2 cells
         r = np.arange(-reach, reach + 1)
         offsets = np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
-        offsets = offsets[np.einsum("ij,ij->i", offsets, offsets) <= reach * reach]
+        if not cover:
+            offsets = offsets[np.einsum("ij,ij->i", offsets, offsets) <= reach * reach]
         cells = np.floor(pts / self.cell).astype(np.int64)
         if len(cells) == 0:
             self.lo, self.dims = np.full(3, -reach, np.int64), np.ones(3, np.int64)

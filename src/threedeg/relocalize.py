@@ -264,6 +264,7 @@ class Relocalizer:
         self.prepared = db.prepared_map  # built once here, not on the first query
         self.prepared.prepare_voxelmaps()
         self.prepared.near_grid(self.search.prescore_m)
+        self.prepared.near_grid(self.verification.inlier_m, cover=True)  # verify's nearest-point lookups
         self._prepare_yaw_spectra()
         self.class_names = tuple(getattr(db.model, "classes", CLASSES))
 
@@ -276,8 +277,13 @@ class Relocalizer:
             return
         cols = db.w.shape[-1]
         if db.w.shape[0] * db.w.shape[1] * (cols // 2 + 1) * 8 <= cfg.spectra_cache_mb * 2 ** 20:
-            self._w_spectra = spectra(db.w)
+            # Filled as queries ask (_place_spectra): a query's pool is ~100 places, and a cold start should not
+            # pay for all of them (np.zeros reserves the memory without touching it).
+            self._w_spectra = np.zeros((db.w.shape[0], db.w.shape[1], cols // 2 + 1), np.complex64)
+            self._have_spectra = np.zeros(db.w.shape[0], dtype=bool)
         if cfg.yaw_consensus_sigma_m > 0:
+            if self._w_spectra is not None:
+                self._w_spectra = spectra(db.w)
             self._neighbours = nb = place_neighbours(db.poses, cfg.yaw_consensus_sigma_m)
             self._map_spectra = ((lambda ix: to_map_frame(spectra(db.w[ix]), nb.heading[ix]))
                                  if self._w_spectra is None else to_map_frame(self._w_spectra, nb.heading))
@@ -381,12 +387,20 @@ class Relocalizer:
         dz = np.where(np.isfinite(dz) & (np.abs(dz) >= cfg.height_deadband_m), dz, 0.0)
         return np.clip(dz, -cfg.max_height_offset_m, cfg.max_height_offset_m)
 
+    def _place_spectra(self, idx) -> np.ndarray:
+        idx = np.asarray(idx, dtype=np.int64)
+        missing = np.unique(idx[~self._have_spectra[idx]])
+        if len(missing):
+            self._w_spectra[missing] = spectra(self.db.w[missing])
+            self._have_spectra[missing] = True
+        return self._w_spectra[idx]
+
     def _yaws(self, obs: Observation, idx: np.ndarray):
         if self._neighbours is not None:
             est = yaw_from_correlation(consensus_correlation(spectra(obs.w), self._map_spectra, self._neighbours,
                                                              np.asarray(idx), self.db.w.shape[-1]))
         elif self._w_spectra is not None:
-            est = yaw_from_correlation(correlation_from_spectra(spectra(obs.w), self._w_spectra[idx],
+            est = yaw_from_correlation(correlation_from_spectra(spectra(obs.w), self._place_spectra(idx),
                                                                 self.db.w.shape[-1]))
         else:
             est = self.db.model.yaw(obs.w, self.db.w[idx])

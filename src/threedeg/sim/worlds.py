@@ -3,6 +3,7 @@
 Presets (procedural, in the spirit of the 3DEG paper's three maps, plus tiny ones for tests and the demo):
   tunnel      a branching tunnel, ~0.5 km of travel, T/X/Y junctions, bends, ramps, niches, 4–6 m drifts
   mine        wide drifts (6–10 m) on a jittered room-and-pillar grid: many junctions, smooth walls
+  mine-large  the same on an 8 x 6 grid, ~3 km of travel: a map the size of a working mine level, for scale
   corridor    a narrow (3–4 m) linear passage of ~150 m with bends and one turn
   tiny-tunnel ≈40 m drift with one branch (≈70 m of travel)
   t-junction  a straight drift with a perpendicular branch in the middle
@@ -88,6 +89,11 @@ WORLD_PRESETS: dict[str, WorldPreset] = {
                         SurfaceConfig(voxel_m=0.3, width_wobble=0.04),
                         PropConfig(per_10m=0.08, duct_prob=0.1, pipe_prob=0.05),  # featureless
                         map_scan_step_m=1.5, query_step_m=3.0),
+    "mine-large": WorldPreset("the mine on an 8 x 6 grid, ~3 km of travel; for scale (database size, start-up)",
+                              lambda rng: net.room_and_pillar(rng, _MINE_STYLE, nx=8, ny=6),
+                              SurfaceConfig(voxel_m=0.3, width_wobble=0.04),
+                              PropConfig(per_10m=0.08, duct_prob=0.1, pipe_prob=0.05),
+                              map_scan_step_m=1.5, query_step_m=3.0),
     "corridor": WorldPreset("narrow linear passage, ~150 m, bends and one turn",
                             lambda rng: net.corridor(rng, _CORRIDOR_STYLE), SurfaceConfig(voxel_m=0.2),
                             PropConfig(per_10m=0.4, duct_prob=0.5)),
