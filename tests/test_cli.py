@@ -61,3 +61,19 @@ def test_unknown_lidar_is_refused(bad_files):
     r = threedeg("build-db", "--map", "m.pcd", "--trajectory", "t.tum", "--out", "db", "--lidar", "nosuch",
                  cwd=bad_files)
     assert r.returncode == 2 and "unknown LiDAR 'nosuch'" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_cold_locate_imports_neither_scipy_nor_torch(tiny_world):
+    """What a cold ``threedeg locate`` loads is its start-up time: scipy.spatial alone was a third of a second of
+    it, and the runtime never needs torch. The answer must still be a pose."""
+    seq, db = tiny_world
+    code = ("import sys\n"
+            "from threedeg.cli import main\n"
+            f"sys.argv = ['threedeg', 'locate', '--db', {str(db)!r}, {str(seq.scan_paths[0])!r}, '--json']\n"
+            "try:\n    main()\nexcept SystemExit as e:\n    code = e.code\n"
+            "heavy = sorted(m for m in sys.modules if m.split('.')[0] in ('scipy', 'torch'))\n"
+            "print(heavy, code, file=sys.stderr)\n"
+            "sys.exit(9 if heavy else code)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert '"success": true' in r.stdout

@@ -44,3 +44,27 @@ def test_bad_lidar_specs(tmp_path):
         resolve_lidar(str(tmp_path / "b.json"))
     with pytest.raises(InputError, match="fov_up_deg must exceed"):
         LidarModel("x", 16, 10, -10, 100, 0.1, 10)
+
+
+def test_beam_histogram_filters_match_scipy():
+    """The LiDAR detector's smoothing and peak picking are in numpy (a cold locate imports no scipy): the same
+    values as scipy.ndimage.gaussian_filter1d and the same peaks as scipy.signal.find_peaks(distance=...), on
+    histograms with plateaus and on smoothed ones (no exact ties in height, where the order is scipy's own)."""
+    from scipy.ndimage import gaussian_filter1d
+    from scipy.signal import find_peaks
+
+    from threedeg.io.lidar_detect import find_peaks_apart, smooth_gaussian
+
+    rng = np.random.default_rng(0)
+    for t in range(300):
+        n = int(rng.integers(10, 400))
+        counts = rng.poisson(rng.uniform(0.5, 30), n).astype(float)
+        if t % 3 == 0:
+            counts = np.round(counts / 5) * 5  # flat tops
+        smooth = smooth_gaussian(counts, 2.0)
+        assert np.allclose(smooth, gaussian_filter1d(counts, 2.0), atol=1e-9)
+        x = smooth + rng.normal(0, 1e-6, n)
+        distance = int(rng.integers(1, 12))
+        assert np.array_equal(find_peaks_apart(x, distance), find_peaks(x, distance=distance)[0])
+    plateau = np.array([0, 1, 3, 3, 3, 1, 0, 2, 2, 0], float)
+    assert find_peaks_apart(plateau, 1).tolist() == find_peaks(plateau)[0].tolist() == [3, 7]

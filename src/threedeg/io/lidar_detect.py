@@ -41,18 +41,50 @@ def _pitch_yaw_range(xyz: np.ndarray):
     return pitch, yaw, r[ok], ok
 
 
+def smooth_gaussian(x: np.ndarray, sigma: float) -> np.ndarray:
+    """``x`` convolved with a Gaussian of ``sigma`` samples cut at 4 σ, mirrored at the ends (edge samples
+    repeated): scipy.ndimage.gaussian_filter1d's defaults, in numpy (scipy would be a third of a second of a cold
+    locate)."""
+    radius = int(4.0 * sigma + 0.5)
+    k = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
+    padded = np.pad(np.asarray(x, dtype=np.float64), radius, mode="symmetric")
+    return np.convolve(padded, k / k.sum(), mode="valid")
+
+
+def find_peaks_apart(x: np.ndarray, distance: int) -> np.ndarray:
+    """Indices of the local maxima of ``x`` (the middle of a flat top), then, highest first, each peak drops the
+    lower ones fewer than ``distance`` samples from it: scipy.signal.find_peaks(x, distance=...) in numpy."""
+    x = np.asarray(x, dtype=np.float64)
+    peaks, i, n = [], 1, len(x)
+    while i < n - 1:
+        if x[i - 1] < x[i]:
+            ahead = i + 1
+            while ahead < n - 1 and x[ahead] == x[i]:
+                ahead += 1
+            if x[ahead] < x[i]:
+                peaks.append((i + ahead - 1) // 2)
+            i = ahead
+        else:
+            i += 1
+    peaks = np.asarray(peaks, dtype=np.int64)
+    keep = np.ones(len(peaks), dtype=bool)
+    for j in np.argsort(x[peaks], kind="stable")[::-1]:
+        if keep[j]:
+            near = np.abs(peaks - peaks[j]) < distance
+            near[j] = False
+            keep[near] = False
+    return peaks[keep]
+
+
 def histogram_beams(pitch_deg: np.ndarray) -> np.ndarray:
     """Beam elevations (sorted, degrees) as the peaks of the pitch histogram."""
-    from scipy.ndimage import gaussian_filter1d
-    from scipy.signal import find_peaks
-
     if len(pitch_deg) < 100:
         return np.zeros(0)
     lo, hi = float(pitch_deg.min()) - 0.1, float(pitch_deg.max()) + 0.1
     bins = max(int(np.ceil((hi - lo) / HIST_BIN_DEG)), 10)
     counts, edges = np.histogram(pitch_deg, bins=bins, range=(lo, hi))
-    smooth = gaussian_filter1d(counts.astype(float), sigma=2.0)
-    peaks, _ = find_peaks(smooth, distance=max(1, int(MIN_BEAM_GAP_DEG / HIST_BIN_DEG)))
+    smooth = smooth_gaussian(counts, 2.0)
+    peaks = find_peaks_apart(smooth, max(1, int(MIN_BEAM_GAP_DEG / HIST_BIN_DEG)))
     if len(peaks) == 0:
         return np.zeros(0)
     # A beam holds a share of the points; stray points between beams (mixed pixels, noise) form small

@@ -163,11 +163,10 @@ class Bus:
 
 
 def publish_pose(bus: Bus, stamp, frame_id: str, pose: np.ndarray, covariance: np.ndarray) -> None:
-    from scipy.spatial.transform import Rotation
-
+    from threedeg.geometry import matrix_to_quat
     from threedeg.ros2 import messages as m
 
-    qx, qy, qz, qw = Rotation.from_matrix(pose[:3, :3]).as_quat()
+    qx, qy, qz, qw = matrix_to_quat(pose[:3, :3])
     x, y, z = (float(v) for v in pose[:3, 3])
     msg = m.PoseWithCovarianceStamped(
         header=m.Header(stamp=m.Time(sec=int(stamp.sec), nanosec=int(stamp.nanosec)), frame_id=frame_id),

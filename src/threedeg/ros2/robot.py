@@ -76,14 +76,13 @@ class Robot:
     def collect(self) -> None:
         """Take what arrived: ``poses`` gains (stamp s, T_map_sensor, covariance 6×6, time received), ``statuses``
         the JSON objects with ``"received_at"`` added (time.monotonic())."""
-        from scipy.spatial.transform import Rotation
+        from threedeg.geometry import quat_to_matrix
 
         now = time.monotonic()
         for msg in self._poses.take(N=1000):
             p = msg.pose.pose
             T = np.eye(4)
-            T[:3, :3] = Rotation.from_quat([p.orientation.x, p.orientation.y, p.orientation.z,
-                                            p.orientation.w]).as_matrix()
+            T[:3, :3] = quat_to_matrix([p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w])
             T[:3, 3] = [p.position.x, p.position.y, p.position.z]
             self.poses.append((m.seconds_of(msg.header.stamp), T, np.reshape(msg.pose.covariance, (6, 6)), now,
                                msg.header.frame_id))
