@@ -84,11 +84,11 @@ def simulate(world: str, work: Path, queries: int, seed: int, data_root: Path | 
 
 def hessian_lambda_min(prepared, points_map: np.ndarray, inlier_m: float) -> tuple[float, list[float]]:
     """λ_min of (1/N) Σ n nᵀ over the scan points' nearest map normals within inlier_m; and its eigenvector."""
-    d, idx = prepared.scipy_tree.query(points_map, k=1, distance_upper_bound=inlier_m)
+    d, _, idx = prepared.nearest(points_map, inlier_m)
     ok = np.isfinite(d)
     if ok.sum() < 10:
         return 0.0, [0.0, 0.0, 0.0]
-    n = prepared._normals[idx[ok]]
+    n = prepared.normals_of(idx[ok])
     H = n.T @ n / len(n)
     w, v = np.linalg.eigh(H)
     return float(w[0]), [round(float(x), 3) for x in np.abs(v[:, 0])]

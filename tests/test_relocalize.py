@@ -357,6 +357,33 @@ def test_a_scan_that_fits_two_places_is_ambiguous(twin_tunnels):
         assert dt < 0.1 and dr < 1.0, (dt, dr)
 
 
+def test_a_drift_that_repeats_beside_the_mapped_one_is_found_by_the_shift_search():
+    """Two identical parallel drifts 10 m apart and places along one only, as a room-and-pillar map repeats one
+    pillar period beside where the descriptor ranks: a scan in the other drift fits both and no place of its own
+    drift is a candidate. The shifted seeds find the twin pose, so the answer is not the wrong drift."""
+    from threedeg.config import Settings
+    from threedeg.database import PlaceDatabase
+    from threedeg.io.trajectory import Trajectory
+    from threedeg.relocalize import Relocalizer, format_result
+
+    lidar = resolve_lidar("vlp16")
+    here, beside = [((0, 0, 0), (40, 0, 0))], [((0, 10, 0), (40, 10, 0))]
+    pts = np.concatenate([rough_tunnels(here, seed=0), rough_tunnels(beside, seed=2)])
+    poses = np.stack([yaw_pose(0.0, (x, 0.0, 0.0)) for x in np.arange(2.0, 39.0, 2.0)])
+    db = PlaceDatabase.build(pts, Trajectory(poses, np.arange(len(poses), dtype=float)), None, lidar=lidar)
+    sensor = MapPartitioner(rough_tunnels(beside, spacing=0.05, seed=1), lidar)
+    for x, yaw in ((20.0, 0.3), (26.0, -0.5)):
+        truth = yaw_pose(yaw, (x, 10.3, 0.2))
+        scan = sensor.submap(truth)
+        res = Relocalizer(db).locate(scan, top_k=10)
+        assert not res.success and res.reason in ("ambiguous", "uncertain"), format_result(res)
+        # without the shifted seeds the engine answers with the mapped drift: the wrong pose, 10 m off
+        blind = Relocalizer(db, Settings().replace(rivals={"shift_attempts": 0})).locate(scan, top_k=10)
+        assert blind.success, format_result(blind)
+        dt, _ = relative_pose_error(blind.pose, truth)
+        assert abs(dt - 10.0) < 0.5, dt
+
+
 def test_a_rejected_pose_that_fits_as_well_makes_the_answer_ambiguous():
     """The gate (min_fitness) is about quality; the ambiguity test compares fits: a far pose rejected at
     0.917 against an accepted 0.953 is a rival (the straight-corridor false accept of bench_aliasing.py)."""

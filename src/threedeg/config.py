@@ -71,6 +71,15 @@ class RivalConfig:
     apart_deg: float = 10.0
     ambiguity_ratio: float = 0.95  # a different pose fitting this well relative to the best: ambiguous
     near_miss_fitness: float = 0.8  # a rejected pose fitting this well can still be a rival
+    # The accepted pose slid sideways: a map that repeats on a grid (room and pillar) fits the scan one period
+    # over, at a place the descriptor never ranked. Shifts up to shift_m, on a shift_step_m grid, pre-scored.
+    shift_m: float = 15.0
+    shift_step_m: float = 1.0
+    shift_attempts: int = 2  # shifted registrations at most (beside ``attempts``)
+    shift_candidates: int = 12  # best pre-scored shifts whose exact overlap is compared
+    # A grid alias is a translation of the whole view: it overlaps the scan before registration nearly as well
+    # as the answer does, where a drift's own shifted views (a tunnel moved along its axis) overlap less.
+    shift_overlap_ratio: float = 0.95
 
 
 @dataclass(frozen=True)

@@ -76,6 +76,7 @@ class Attempt:
     outcome: RefineOutcome
     accepted: bool  # verified, and did not slide away from its place
     rival: bool = False  # registered by the rival search
+    shifted: bool = False  # …from the accepted pose moved sideways (RivalConfig.shift_m)
 
     @property
     def verification(self) -> Verification:
@@ -487,26 +488,64 @@ class Relocalizer:
         well as its seed did: an alias that fits as well after registration fits about as well before."""
         cfg = self.rivals
         accepted = trail.best_verified()
-        away = self._rival_seeds(trail, accepted)
-        if not away:
-            return
         # The grid's pre-score is coarse (a tunnel is "near the map" from almost any seed in it), so the
         # gate compares exact overlaps (k-d tree) of the accepted seed and the rivals.
         reference = max((a for a in trail.verified if not a.rival), key=lambda a: a.hypothesis.prescore)
-        exact = _overlap(self.prepared, probe, np.stack([reference.hypothesis.seed] + [h.seed for h in away]),
-                         self.search.prescore_m)
-        # Best first by overlap less the main search's descriptor penalty: the same place turned 180°
-        # (nearest in q, overlapping less) comes after the other end of a symmetric corridor.
-        penalty = self.search.descriptor_weight * (np.array([h.distance for h in away])
-                                                   - accepted.hypothesis.distance)
-        tried = 0
-        for j in np.argsort(-(exact[1:] - penalty), kind="stable"):
-            if tried >= cfg.attempts:
+        # Best first by overlap less the main search's descriptor penalty: the same place turned 180° (nearest in
+        # q, overlapping less) comes after the other end of a symmetric corridor. Shifts by overlap alone: they
+        # look for the aliases the descriptor did not rank.
+        for away, attempts, weight, ratio, shifted in (
+                (self._rival_seeds(trail, accepted), cfg.attempts, self.search.descriptor_weight, cfg.prescore_ratio,
+                 False),
+                (self._shift_seeds(obs, probe, accepted), cfg.shift_attempts, 0.0, cfg.shift_overlap_ratio, True)):
+            if not away or attempts <= 0:
+                continue
+            exact = _overlap(self.prepared, probe, np.stack([reference.hypothesis.seed] + [h.seed for h in away]),
+                             self.search.prescore_m)
+            penalty = weight * (np.array([h.distance for h in away]) - accepted.hypothesis.distance)
+            tried = 0
+            for j in np.argsort(-(exact[1:] - penalty), kind="stable"):
+                if tried >= attempts:
+                    break
+                if exact[1 + j] < ratio * exact[0]:
+                    continue  # it overlaps the scan much less than the accepted seed did: not an alias
+                tried += 1
+                attempt = self.register(obs, scan, away[j], cfg.give_up * accepted.fitness, rival=True)
+                attempt.shifted = shifted
+                trail.attempts.append(attempt)
+
+    def _shift_seeds(self, obs: Observation, probe: np.ndarray, accepted: Attempt) -> list[Hypothesis]:
+        """The accepted pose moved sideways on a horizontal grid (rivals.shift_m), at the shifts the scan lands
+        on the map about as well as there, farther apart than a registration converges from (rivals.seed_m),
+        best pre-scored first; each is given the place nearest it."""
+        cfg = self.rivals
+        if cfg.shift_m <= 0 or cfg.shift_candidates <= 0:
+            return []
+        r = np.arange(-cfg.shift_m, cfg.shift_m + 1e-9, cfg.shift_step_m)
+        grid = np.stack(np.meshgrid(r, r, indexing="ij"), -1).reshape(-1, 2)
+        norm = np.linalg.norm(grid, axis=1)
+        grid = grid[(norm <= cfg.shift_m) & (norm >= cfg.seed_m)]
+        if not len(grid):
+            return []
+        seeds = np.repeat(accepted.pose[None], len(grid), axis=0)
+        seeds[:, :2, 3] += grid
+        near = self.prepared.near_grid(self.search.prescore_m)
+        scores = near.share_near(probe, seeds)
+        floor = cfg.prescore_ratio * float(near.share_near(probe, accepted.pose[None])[0])
+        picked: list[int] = []
+        for j in np.lexsort((np.arange(len(grid)), -scores)):
+            if scores[j] < floor or len(picked) >= cfg.shift_candidates:
                 break
-            if exact[1 + j] < cfg.prescore_ratio * exact[0]:
-                continue  # it overlaps the scan much less than the accepted seed did: not an alias
-            tried += 1
-            trail.attempts.append(self.register(obs, scan, away[j], cfg.give_up * accepted.fitness, rival=True))
+            # one seed per basin: registration from seeds this near each other lands alike
+            if all(np.linalg.norm(grid[j] - grid[k]) >= cfg.seed_m for k in picked):
+                picked.append(int(j))
+        if not picked:
+            return []
+        positions = self.db.poses[:, :3, 3]
+        rows = [int(np.argmin(np.linalg.norm(positions - seeds[j, :3, 3], axis=1))) for j in picked]
+        dist = np.linalg.norm(np.asarray(self.db.q)[rows] - obs.q.reshape(1, -1), axis=1)
+        return [Hypothesis(row, len(self.db), float(d), seeds[j], float(scores[j]), float(scores[j]))
+                for row, d, j in zip(rows, dist, picked)]
 
     def _rival_seeds(self, trail: Trail, accepted: Attempt) -> list[Hypothesis]:
         """Untried seeds away from the accepted pose, nearest in q first (to the scan or to the accepted
@@ -583,8 +622,10 @@ def decide(trail: Trail, cfg) -> Decision:
 
 
 def best_rival(trail: Trail, best: Attempt, cfg) -> Attempt | None:
-    """The best-fitting registered pose far from ``best`` that was not rejected for its geometry alone."""
-    far = [a for a in trail.attempts if a is not best and a.reason in ("", "low-fitness")
+    """The best-fitting registered pose far from ``best`` that was not rejected for its geometry alone. A pose
+    slid from the answer (Attempt.shifted) fits part of the scan by construction (its own drift's walls): it
+    makes the answer ambiguous when it fits alike (``decide``) but does not lower the confidence below that."""
+    far = [a for a in trail.attempts if a is not best and a.reason in ("", "low-fitness") and not a.shifted
            and not _near(a.pose, best.pose, cfg.apart_m, cfg.apart_deg)]
     return max(far, key=lambda a: a.fitness) if far else None
 
