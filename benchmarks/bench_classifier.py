@@ -108,6 +108,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sweep", action="store_true")
     ap.add_argument("--cv", action="store_true",
                     help="leave-one-training-world-out cross-validation of the sweep's settings (no held-out data)")
+    ap.add_argument("--cv-settings", type=str, default=None,
+                    help='JSON list of settings for --cv instead of the built-in ones: \'[{}, {"balance": "world"}]\'')
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
     model = DescriptorModel.load(a.model)
@@ -175,15 +177,17 @@ def main(argv=None) -> int:
         print(f"-- sweep (one setting changed from the defaults; on {', '.join(sweep_on.names)})")
         for over in ({"steps": 500}, {"steps": 6000}, {"hidden": 32}, {"hidden": 128}, {"hidden": 256},
                      {"dropout": 0.3}, {"weight_decay": 1e-3}, {"weight_decay": 1e-2}, {"label_smoothing": 0.0},
-                     {"label_smoothing": 0.3}, {"lr": 1e-3}, {"use_map_places": False}):
+                     {"label_smoothing": 0.3}, {"lr": 1e-3}, {"use_map_places": False}, {"balance": "world"}):
             r = results[f"sweep {over}"] = fit_and_score(sweep_on, val, replace(cfg, **over), seeds)
             show(f"  {json.dumps(over)}", r, len(seeds))
     if a.cv:
         cv_on = both if extra is not None else base
         print(f"-- leave-one-world-out cross-validation on {', '.join(cv_on.names)} (mean macro recall over the "
               "folds whose scans hold two classes or more; seed 0); held-out worlds not used")
-        for over in ({}, {"steps": 500}, {"steps": 6000}, {"hidden": 128}, {"dropout": 0.3}, {"dropout": 0.5},
-                     {"weight_decay": 1e-3}, {"hidden": 256, "steps": 4000, "dropout": 0.3}):
+        settings = json.loads(a.cv_settings) if a.cv_settings else (
+            {}, {"steps": 500}, {"steps": 6000}, {"hidden": 128}, {"dropout": 0.3}, {"dropout": 0.5},
+            {"weight_decay": 1e-3}, {"hidden": 256, "steps": 4000, "dropout": 0.3}, {"balance": "world"})
+        for over in settings:
             c, folds = replace(cfg, **over), []
             for k in range(len(cv_on.names)):
                 test = cv_on.select((cv_on.sequence == k) & cv_on.is_scan & (cv_on.labels >= 0))

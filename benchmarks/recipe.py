@@ -243,6 +243,8 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--hidden", type=int, default=None)
     c.add_argument("--seed", type=int, default=None)
     c.add_argument("--yaw-rolls", type=int, default=None, help="yaw-rolled copies per image (default: 0 for 3deg-eq)")
+    c.add_argument("--balance", choices=("class", "world"), default=None,
+                   help="batches balanced by class, or by class and by world within it (ClassifierFitConfig.balance)")
     c.add_argument("--cache", type=Path, default=None, help="range-image cache shared between runs")
     f = sub.add_parser("finetune", help="stage 2 again from MODEL, then re-fit its classifier")
     f.add_argument("data", type=Path)
@@ -294,7 +296,7 @@ def _cmd_classifier(a) -> int:
     from threedeg.errors import InputError
     from threedeg.train.classifier import ClassifierFitConfig, refit_classifier
 
-    over = {"steps": a.steps, "hidden": a.hidden, "seed": a.seed, "yaw_rolls": a.yaw_rolls}
+    over = {"steps": a.steps, "hidden": a.hidden, "seed": a.seed, "yaw_rolls": a.yaw_rolls, "balance": a.balance}
     ccfg = replace(ClassifierFitConfig(), **{k: v for k, v in over.items() if v is not None})
     try:
         refit_classifier(a.model, classifier_train_dirs(a.data), a.out or a.model, _present(a.data, VAL_WORLDS),

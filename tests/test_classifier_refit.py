@@ -208,3 +208,40 @@ def test_describe_with_no_return_copies_adds_holed_copies(world, model_dir):
     assert np.all(both.is_scan[:2 * ns]) and not np.any(both.is_scan[2 * ns:])
     moved = np.linalg.norm(both.q[ns:2 * ns] - both.q[:ns], axis=1)
     assert np.median(moved) > 1e-3  # the holes change q: they reached the network
+
+
+def test_world_balance_draws_every_world_equally_within_a_class():
+    # World 0 holds 900 straight and 90 junction items, world 1 holds 30 and 3, world 2 only 60 straight: under
+    # "world" balance each class is still a third of the draws, and within a class each world holding it half
+    # (junction) or a third (straight) of them, however few items it has. Without groups: class balance alone.
+    from threedeg.train.classifier import _balanced_draws
+
+    labels = np.r_[np.zeros(900, int), np.ones(90, int), np.zeros(30, int), np.ones(3, int), np.zeros(60, int)]
+    groups = np.r_[np.zeros(990, int), np.ones(33, int), np.full(60, 2)]
+    idx = _balanced_draws(labels, groups, np.random.default_rng(0))(60000)
+    share = {c: np.mean(labels[idx] == c) for c in (0, 1)}
+    assert abs(share[0] - 0.5) < 0.02 and abs(share[1] - 0.5) < 0.02, share
+    for c, worlds in ((0, (0, 1, 2)), (1, (0, 1))):
+        of_class = groups[idx][labels[idx] == c]
+        for g in worlds:
+            assert abs(np.mean(of_class == g) - 1 / len(worlds)) < 0.02, (c, g)
+    plain = _balanced_draws(labels, None, np.random.default_rng(0))(60000)
+    junction = groups[plain][labels[plain] == 1]
+    assert abs(np.mean(junction == 1) - 3 / 93) < 0.01  # items in proportion within a class
+
+
+def test_world_balance_fits_and_bad_balance_is_input_error():
+    from threedeg.model.config import NetConfig
+    from threedeg.model.networks import Classifier
+
+    rng = np.random.default_rng(1)
+    y = np.r_[np.zeros(300, int), np.ones(60, int), np.zeros(20, int), np.ones(20, int)]
+    g = np.r_[np.zeros(360, int), np.ones(40, int)]
+    q = (rng.normal(size=(3, 64))[y] + 0.5 * rng.normal(size=(len(y), 64))).astype(np.float32)
+    head = Classifier(NetConfig(variant="3deg"))
+    curve = fit_classifier(head, q, y, ClassifierFitConfig(steps=200, balance="world"), groups=g)
+    assert curve[-1] < curve[0]
+    with torch.no_grad():
+        assert np.mean(head(torch.from_numpy(q)).argmax(1).numpy() == y) > 0.9
+    with pytest.raises(InputError, match="balance"):
+        fit_classifier(head, q, y, ClassifierFitConfig(steps=10, balance="sequence"), groups=g)

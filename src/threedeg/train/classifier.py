@@ -53,6 +53,10 @@ class ClassifierFitConfig:
     # Copies of each training image with blocks of no return (threedeg.train.augment), so that a hole in a scan
     # does not read as an opening. 1 by the frozen-q experiment quoted there (2 copies: 0.880 against 0.884).
     no_return_copies: int = 1
+    # "class": a third of each batch per class; "world": the same, and within a class every training world
+    # (sequence) equally often, so that a few large simulated worlds do not define the class; "world" by
+    # `bench_classifier.py --cv` (docs/tuning.md, "classifier").
+    balance: str = "world"
     seed: int = 0
     threads: int = 1
 
@@ -119,35 +123,58 @@ def scores_summary(probs: np.ndarray, labels: np.ndarray) -> dict:
             "confusion": confusion(np.argmax(probs, axis=1), labels).tolist()}
 
 
+def _balanced_draws(labels: np.ndarray, groups: np.ndarray | None, rng) -> Callable[[int], np.ndarray]:
+    """A sampler of `n` indices: a class uniformly among those present, then (with `groups`) a group uniformly
+    among those holding that class, then an item of that (group, class) cell, all with replacement."""
+    keys = labels if groups is None else np.asarray(groups, np.int64) * len(CLASSES) + labels
+    cells = [np.nonzero(keys == k)[0] for k in np.unique(keys)]
+    cell_class = np.array([labels[ix[0]] for ix in cells])
+    classes = np.unique(cell_class)
+    order = np.argsort(cell_class, kind="stable")  # cells grouped by class
+    per_class = np.array([np.sum(cell_class == c) for c in classes])
+    first_cell = np.r_[0, np.cumsum(per_class)[:-1]]
+    sizes = np.array([len(ix) for ix in cells])[order]
+    starts = np.r_[0, np.cumsum(sizes)[:-1]]
+    flat = np.concatenate([cells[k] for k in order])
+
+    def draw(n: int) -> np.ndarray:
+        cls = rng.integers(0, len(classes), n)
+        cell = first_cell[cls]
+        if groups is not None:  # without groups one cell per class, and the draws those of class balance alone
+            cell = cell + rng.integers(0, 1 << 62, n) % per_class[cls]
+        return flat[starts[cell] + rng.integers(0, 1 << 62, n) % sizes[cell]]
+
+    return draw
+
+
 def fit_classifier(classifier, q: np.ndarray, labels: np.ndarray, cfg: ClassifierFitConfig = ClassifierFitConfig(),
-                   log: Callable[[str], None] | None = None) -> list[float]:
+                   log: Callable[[str], None] | None = None, groups: np.ndarray | None = None) -> list[float]:
     """Train `classifier` (threedeg.model.networks.Classifier) in place on frozen q; returns the mean loss of
     each tenth of the steps. Each batch draws the same number of samples of every class present (with
-    replacement), the paper's class-balanced resampling; the loss is the label-smoothed multi-class hinge."""
+    replacement), the paper's class-balanced resampling; with cfg.balance "world" and `groups` (the training
+    world of each item), every world holding a class equally often within it. The loss is the label-smoothed
+    multi-class hinge."""
     import torch
     from torch.nn import functional as F
 
     from threedeg.model.losses import multiclass_hinge_loss
 
+    if cfg.balance not in ("class", "world"):
+        raise InputError(f"classifier: balance must be 'class' or 'world', not {cfg.balance!r}")
     ok = labels >= 0
     q, labels = np.asarray(q, np.float32)[ok], np.asarray(labels, np.int64)[ok]
-    by_class = [np.nonzero(labels == c)[0] for c in range(len(CLASSES))]
-    by_class = [ix for ix in by_class if len(ix)]
-    if len(by_class) < 2:
+    if len(np.unique(labels)) < 2:
         raise InputError("classifier: the training data holds fewer than two classes")
     torch.set_num_threads(max(1, cfg.threads))
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
+    draw = _balanced_draws(labels, None if cfg.balance == "class" or groups is None else np.asarray(groups)[ok], rng)
     q_t, y_t = torch.from_numpy(q), torch.from_numpy(labels)
     opt = torch.optim.Adam(classifier.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sizes = np.array([len(ix) for ix in by_class])
-    starts = np.r_[0, np.cumsum(sizes)[:-1]]
-    flat = np.concatenate(by_class)
     curve, chunk, acc = [], max(1, cfg.steps // 10), 0.0
     classifier.train()
     for step in range(cfg.steps):
-        cls = rng.integers(0, len(by_class), cfg.batch)
-        idx = flat[starts[cls] + rng.integers(0, 1 << 62, cfg.batch) % sizes[cls]]
+        idx = draw(cfg.batch)
         h = F.relu(classifier.fc1(q_t[idx]))
         scores = classifier.fc2(F.dropout(h, cfg.dropout, training=True) if cfg.dropout > 0 else h)
         loss = multiclass_hinge_loss(scores, y_t[idx], cfg.label_smoothing)
@@ -175,7 +202,7 @@ def fit_head(train: LabelledQ, cfg: ClassifierFitConfig = ClassifierFitConfig())
     fit_on = train if cfg.use_map_places else train.scans()
     torch.manual_seed(cfg.seed)
     head = Classifier(NetConfig(variant="3deg", q_dim=int(train.q.shape[1]), cls_hidden=int(cfg.hidden)))
-    return head, fit_classifier(head, fit_on.q, fit_on.labels, cfg)
+    return head, fit_classifier(head, fit_on.q, fit_on.labels, cfg, groups=fit_on.sequence)
 
 
 def classifier_probs(classifier, q: np.ndarray) -> np.ndarray:
@@ -191,7 +218,9 @@ def _card_section(cfg: ClassifierFitConfig, train_names, val_names, before: dict
              f"The descriptor is that of `{source.name}` (descriptor.onnx copied unchanged); the classifier was "
              f"trained again on its q of {len(train_names)} training worlds ({', '.join(train_names)}) for "
              f"{cfg.steps} steps in {seconds:.1f} s ({rolls} yaw-rolled copies per image): class-balanced "
-             f"batches of {cfg.batch}, label smoothing {cfg.label_smoothing}, multi-class hinge, Adam lr {cfg.lr}, "
+             f"batches of {cfg.batch}" + (" (every world equally often within a class)" if cfg.balance == "world"
+                                          else "")
+             + f", label smoothing {cfg.label_smoothing}, multi-class hinge, Adam lr {cfg.lr}, "
              f"hidden {cfg.hidden}"
              + (", map places included" if cfg.use_map_places else "") + ".", ""]
     if after is not None:
