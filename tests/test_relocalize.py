@@ -406,3 +406,37 @@ def test_a_rejected_pose_that_fits_as_well_makes_the_answer_ambiguous():
     trail.attempts.append(near_miss)
     decision = decide(trail, cfg)
     assert decision.accepted is accepted and decision.rival is near_miss and decision.reason == "ambiguous"
+
+
+def test_coarse_steps_put_the_right_seed_first_when_the_descriptor_misleads(tiny_world):
+    """A descriptor that does not carry to a map (here: random q for every place) ranks the right place
+    anywhere, and a tunnel is "near the map" from anywhere in it: the pre-score cannot sort the seeds. A few
+    coarse VGICP steps from each seed can: the right place comes first, moved nearer the truth, and two
+    registrations are enough to localize."""
+    from threedeg.config import Settings
+    from threedeg.database import PlaceDatabase
+    from threedeg.geometry import pose_error
+    from threedeg.io import read_points
+    from threedeg.relocalize import Relocalizer
+
+    seq, db_path = tiny_world
+    db = PlaceDatabase.load(db_path)
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=db.q.shape).astype(np.float32)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    blind = PlaceDatabase(db.poses, db.place_ids, q, db.w, db.classes, db.map_points, db.lidar, db.model,
+                          db.model_dir, db.meta, db.config, db.floor_heights, db.calibration)
+    reloc = Relocalizer(blind, Settings().replace(search={"max_attempts": 2, "coarse_after": 1, "reach_m": 0.0}))
+    first_right = localized = 0
+    for path, truth in zip(seq.scan_paths, seq.scan_poses.poses):
+        obs = reloc.observe(read_points(path).xyz)
+        scan = prepare_scan(obs.points, reloc.refine_config)
+        hyps = reloc.rank(obs, scan.probe(reloc.search.prescore_points), 10).hypotheses
+        ordered = reloc.coarse_order(scan, hyps)
+        dt, dr = pose_error(ordered[0].seed, truth)
+        first_right += bool(dt < 1.0 and dr < 5.0)  # moved by the coarse steps to within a metre
+        res = reloc.locate_observation(obs)
+        localized += bool(res.success and pose_error(res.pose, truth)[0] < 0.2)
+    n = len(seq.scan_paths)
+    assert first_right >= n - 1, (first_right, n)
+    assert localized >= n - 1, (localized, n)

@@ -39,6 +39,17 @@ class SearchConfig:
     confident_fitness: float = 0.85  # accept at once a verified pose this good
     settle_attempts: int = 3  # …otherwise, with a verified pose in hand, stop once this many registrations ran
     max_shift_m: float = 15.0  # a pose this far from its place slid along a corridor: rejected
+    # After this many registrations without a verified pose, the next seeds (up to coarse_seeds, one per
+    # basin) are re-ordered by the fit of a few coarse VGICP steps each: where the descriptor and the pre-score
+    # both mislead (another map style, a tunnel near the map from anywhere), the right seed comes first.
+    coarse_after: int = 2  # 0: off
+    coarse_seeds: int = 48
+    coarse_apart_m: float = 0.5  # seeds nearer than this (and turned less than coarse_apart_deg) count once
+    coarse_apart_deg: float = 3.0
+    coarse_voxel_m: float = 1.5  # the scan thinned to this
+    coarse_resolution_m: float = 2.0  # VGICP voxels
+    coarse_iterations: int = 3
+    coarse_probe_points: int = 150  # fit measured on this many scan points
     stop_when_degenerate: bool = True  # a fitting but degenerate pose ends the search
     # Off the trajectory: when no place seed verifies, the best places' seeds are moved on a grid this wide.
     reach_m: float = 5.0  # 0: off

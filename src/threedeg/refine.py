@@ -307,6 +307,7 @@ class PreparedScan:
     cloud: small_gicp.PointCloud
     tree: small_gicp.KdTree
     _probes: dict[int, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
+    _coarse: dict[float, small_gicp.PointCloud] = field(default_factory=dict, repr=False, compare=False)
 
     @cached_property
     def points(self) -> np.ndarray:
@@ -322,6 +323,28 @@ class PreparedScan:
 
     def __len__(self) -> int:
         return self.cloud.size()
+
+    def coarse(self, voxel_m: float, neighbors: int = 10) -> small_gicp.PointCloud:
+        """The scan thinned to ``voxel_m`` with its covariances (for coarse_poses), computed once per size."""
+        key = round(float(voxel_m), 6)
+        if key not in self._coarse:
+            self._coarse[key], _ = small_gicp.preprocess_points(np.ascontiguousarray(self.points, dtype=np.float64),
+                                                                voxel_m, neighbors, 1)
+        return self._coarse[key]
+
+
+def coarse_poses(prepared: PreparedMap, cloud: small_gicp.PointCloud, seeds: np.ndarray, resolution_m: float,
+                 iterations: int) -> np.ndarray:
+    """(H, 4, 4) poses of a few VGICP iterations of a thinned scan from each of H seeds: a registration's first
+    steps at a fraction of its cost, where the map's own pre-score cannot tell places apart (a tunnel is near the
+    map from anywhere in it)."""
+    vm = prepared.voxelmap(resolution_m)
+    out = np.empty((len(seeds), 4, 4))
+    for k, T in enumerate(seeds):
+        res = small_gicp.align(vm, cloud, init_T_target_source=np.asarray(T, dtype=np.float64),
+                               max_correspondence_distance=resolution_m, max_iterations=iterations, num_threads=1)
+        out[k] = res.T_target_source
+    return out
 
 
 def prepare_scan(points: np.ndarray, config: RefineConfig = RefineConfig()) -> PreparedScan:
@@ -402,6 +425,17 @@ def _inliers(prepared: PreparedMap, points: np.ndarray, pose: np.ndarray, config
     moved = points @ pose[:3, :3].T + pose[:3, 3]
     d, plane, idx = prepared.nearest(moved, config.inlier_m)
     return plane, idx, (d <= config.inlier_m) & (plane <= config.plane_m)
+
+
+def probe_fitnesses(prepared: PreparedMap, probe: np.ndarray, poses: np.ndarray,
+                    config: VerificationConfig = VerificationConfig()) -> np.ndarray:
+    """``probe_fitness`` at each of (H, 4, 4) ``poses``, in one nearest-point lookup."""
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    if len(poses) == 0 or len(probe) == 0:
+        return np.zeros(len(poses))
+    moved = np.asarray(probe, np.float64)[None] @ np.swapaxes(poses[:, :3, :3], 1, 2) + poses[:, None, :3, 3]
+    d, plane, _ = prepared.nearest(moved.reshape(-1, 3), config.inlier_m)
+    return np.mean(((d <= config.inlier_m) & (plane <= config.plane_m)).reshape(len(poses), -1), axis=1)
 
 
 def probe_points(points: np.ndarray, n: int) -> np.ndarray:

@@ -28,7 +28,7 @@ import numpy as np
 from threedeg.config import Settings
 from threedeg.database import PlaceDatabase, floor_height
 from threedeg.errors import InputError
-from threedeg.geometry import pose_to_tum, wrap_angle, yaw_of, yaw_poses
+from threedeg.geometry import pose_to_tum, wrap_angle, yaw_of, yaw_of_rotation, yaw_poses
 from threedeg.labels import CLASSES
 from threedeg.model.yaw import (
     consensus_correlation,
@@ -42,7 +42,9 @@ from threedeg.refine import (
     PaperRefineConfig,
     RefineOutcome,
     Verification,
+    coarse_poses,
     prepare_scan,
+    probe_fitnesses,
     refine,
     refine_paper,
     relative_pose_error,
@@ -422,11 +424,21 @@ class Relocalizer:
         first = len(trail.attempts)
         landed = [a.pose for a in trail.attempts]  # where this query's registrations converged
         skipped: list[Hypothesis] = []
-        stop = len(hypotheses)
-        for n, h in enumerate(hypotheses):
-            if h.prescore < cfg.min_prescore or len(trail.attempts) - first >= budget:
+        # The first hopeless seed ends the search; later ones that overlap better stay for the rival search.
+        cut = next((k for k, h in enumerate(hypotheses) if h.prescore < cfg.min_prescore), len(hypotheses))
+        later = [h for h in hypotheses[cut:] if h.prescore >= cfg.min_prescore]
+        hypotheses = list(hypotheses[:cut])
+        stop, n, reordered = len(hypotheses), 0, False
+        while n < len(hypotheses):
+            if len(trail.attempts) - first >= budget:
                 stop = n
                 break
+            if not reordered and cfg.coarse_after and len(trail.attempts) - first >= cfg.coarse_after \
+                    and not trail.verified:
+                hypotheses[n:] = self.coarse_order(scan, hypotheses[n:])
+                reordered = True
+            h = hypotheses[n]
+            n += 1
             # A seed next to where an earlier registration landed would only repeat it.
             if any(_near(h.seed, pose, cfg.same_seed_m, cfg.same_seed_deg) for pose in landed):
                 skipped.append(h)
@@ -438,15 +450,33 @@ class Relocalizer:
                     and not trail.verified:
                 # Any other place this scan fits would be degenerate alike (a featureless corridor).
                 trail.degenerate_stop = True
-                stop = n + 1
+                stop = n
                 break
             best = trail.best_verified()
             if best is not None and (best.fitness >= cfg.confident_fitness
                                      or len(trail.attempts) - first >= cfg.settle_attempts):
-                stop = n + 1
+                stop = n
                 break
-        trail.untried.extend(h for h in [*skipped, *hypotheses[stop:]] if h.prescore >= cfg.min_prescore)
+        trail.untried.extend([*skipped, *hypotheses[stop:], *later])
         return trail
+
+    def coarse_order(self, scan, hypotheses: list[Hypothesis]) -> list[Hypothesis]:
+        """The first search.coarse_seeds of ``hypotheses`` that lie apart (one per registration basin), each
+        moved by a few coarse VGICP steps and re-ordered by the share of the scan's probe points that then lie on
+        the map; the rest follow as they were. A moved seed keeps its place, rank and descriptor distance."""
+        cfg = self.search
+        picked = _apart(np.stack([h.seed for h in hypotheses]) if hypotheses else np.zeros((0, 4, 4)),
+                        cfg.coarse_seeds, cfg.coarse_apart_m, cfg.coarse_apart_deg)
+        if len(picked) < 2:
+            return hypotheses
+        poses = coarse_poses(self.prepared, scan.coarse(cfg.coarse_voxel_m), np.stack([hypotheses[k].seed
+                             for k in picked]), cfg.coarse_resolution_m, cfg.coarse_iterations)
+        fit = probe_fitnesses(self.prepared, scan.probe(cfg.coarse_probe_points), poses, self.verification)
+        moved = [replace(hypotheses[k], seed=poses[i], priority=float(fit[i])) for i, k in enumerate(picked)]
+        order = np.lexsort((np.arange(len(moved)), -np.round(fit, 3)))
+        chosen = set(picked)
+        rest = [h for k, h in enumerate(hypotheses) if k not in chosen]
+        return [moved[i] for i in order] + rest
 
     def reach(self, ranking: Ranking, probe: np.ndarray) -> list[Hypothesis]:
         """Seeds off the trajectory: the best-ranked places' seeds moved on a horizontal grid around them (a
@@ -628,6 +658,25 @@ def best_rival(trail: Trail, best: Attempt, cfg) -> Attempt | None:
     far = [a for a in trail.attempts if a is not best and a.reason in ("", "low-fitness") and not a.shifted
            and not _near(a.pose, best.pose, cfg.apart_m, cfg.apart_deg)]
     return max(far, key=lambda a: a.fitness) if far else None
+
+
+def _apart(seeds: np.ndarray, most: int, min_m: float, min_deg: float) -> list[int]:
+    """Indices of up to ``most`` of (H, 4, 4) ``seeds``, in order, none within min_m and min_deg of one picked
+    before it (``_near``'s test, on positions and headings, for a few hundred seeds at once)."""
+    picked: list[int] = []
+    if len(seeds) == 0:
+        return picked
+    pos, heading = seeds[:, :3, 3], yaw_of_rotation(seeds[:, :3, :3])
+    for k in range(len(seeds)):
+        if len(picked) >= most:
+            break
+        if picked:
+            near = (np.linalg.norm(pos[picked] - pos[k], axis=1) <= min_m) & \
+                   (np.degrees(np.abs(wrap_angle(heading[picked] - heading[k]))) <= min_deg)
+            if near.any():
+                continue
+        picked.append(k)
+    return picked
 
 
 def _near(a: np.ndarray, b: np.ndarray, max_m: float, max_deg: float) -> bool:
