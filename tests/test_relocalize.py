@@ -291,6 +291,27 @@ def test_verification_measures_degeneracy(straight_corridor, hand_world):
     assert jn.accepted and jn.lambda_min > 0.05 and jn.reason == "", jn
 
 
+def test_a_weak_axis_that_the_surfaces_still_pin_is_kept(straight_corridor, hand_world):
+    """Under the λ bound, a pose is kept when sliding it 1 m along its weak axis loses the fit: the rough walls
+    of a straight drift pin it (held to a bound it fails here on purpose), a featureless box corridor does not."""
+    from dataclasses import replace
+
+    from threedeg.refine import VerificationConfig
+
+    strict = VerificationConfig(min_fitness=0.8, max_rmse_m=0.1, min_lambda=0.5)  # every pose is "weak" here
+    prepared, sensor = hand_world
+    truth = yaw_pose(0.1, (20.0, 0.2, 0.2))
+    rough = prepare_scan(sensor.submap(truth))
+    kept = verify(prepared, rough, truth, strict)
+    assert kept.accepted and kept.lambda_min < 0.5, kept
+    alone = verify(prepared, rough, truth, replace(strict, slide_m=0.0))
+    assert not alone.accepted and alone.reason == "degenerate", alone
+    db, scan = straight_corridor
+    box = yaw_pose(0.2, (100.3, 0.4, 0.0))
+    v = verify(db.prepared_map, prepare_scan(scan(box)), box, strict)
+    assert not v.accepted and v.reason == "degenerate", v
+
+
 def test_featureless_corridor_is_not_localized(straight_corridor):
     from threedeg.relocalize import Relocalizer, format_result
 

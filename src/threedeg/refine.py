@@ -82,6 +82,11 @@ class VerificationConfig:
     # database's calibrated bound (a long drift's right poses are weakly constrained along it).
     min_lambda: float | None = None
     fallback_min_lambda: float = 0.05
+    # Below min_lambda the pose is moved slide_m both ways along its weak axis: if the fit falls under
+    # slide_ratio of its own each way, the surfaces do pin it there (a rough or bending drift), and it is kept.
+    # A featureless corridor fits as well a metre along: degenerate.
+    slide_m: float = 1.0  # 0: off (λ alone decides)
+    slide_ratio: float = 0.9
     min_scan_points: int = 100
     min_confidence: float = 0.8  # a pose whose calibrated confidence is lower is not an answer ("uncertain")
 
@@ -412,11 +417,24 @@ def verify(prepared: PreparedMap, scan: PreparedScan, pose: np.ndarray,
         reason = "low-fitness"
     elif rmse > config.max_rmse_m:
         reason = "high-rmse"
-    elif lam < config.min_lambda:
+    elif lam < config.min_lambda and not _pinned(prepared, pts, pose, np.asarray(axis), fitness, config):
         reason = "degenerate"
     else:
         reason = ""
     return Verification(fitness, rmse, not reason, lam, axis, reason)
+
+
+def _pinned(prepared: PreparedMap, points: np.ndarray, pose: np.ndarray, axis: np.ndarray, fitness: float,
+            config: VerificationConfig) -> bool:
+    """Whether moving the pose slide_m both ways along ``axis`` (map frame) loses the fit (VerificationConfig)."""
+    if config.slide_m <= 0 or not np.any(axis):
+        return False
+    for sign in (1.0, -1.0):
+        moved = np.array(pose, dtype=np.float64)
+        moved[:3, 3] += sign * config.slide_m * axis / np.linalg.norm(axis)
+        if float(np.mean(_inliers(prepared, points, moved, config)[2])) >= config.slide_ratio * fitness:
+            return False
+    return True
 
 
 def _inliers(prepared: PreparedMap, points: np.ndarray, pose: np.ndarray, config: VerificationConfig):
