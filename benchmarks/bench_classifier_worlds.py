@@ -1,7 +1,8 @@
 """Why the straight / junction / turn classifier fails on real geometry: per world, its confusion matrices and its
 junction recall by distance from the junction.
 
-    python benchmarks/bench_classifier_worlds.py [--model DIR ...] [--worlds a,b] [--own DATA] [--work DIR] [--json F]
+    python benchmarks/bench_classifier_worlds.py [--model DIR ...] [--worlds a,b] [--own DATA] [--work DIR] [--stale]
+                                                  [--json F]
 
 For each open world of benchmarks/bench_foreign.py (the sequences it simulated and cached in --work; made the
 same way when missing) and, with --own, each validation world of benchmarks/recipe.py in DATA, every model's
@@ -30,13 +31,20 @@ from threedeg.labels import CLASSES
 DIST_BINS_M = (-np.inf, -1.0, 0.0, 1.0, 2.0, np.inf)
 
 
-def _sequence(w, work: Path, data: Path, queries: int) -> Path | str:
-    """The world's cached sequence (bench_foreign's, when its recipe matches), else bench_foreign.prepare's."""
+def _sequence(w, work: Path, data: Path, queries: int, stale: bool = False) -> Path | str:
+    """The world's cached sequence (bench_foreign's, when its recipe matches; with `stale`, also when only the
+    simulator's source differs), else bench_foreign.prepare's."""
     import bench_foreign as bf
 
     seq, stamp = work / w.name / "seq", work / w.name / "recipe.json"
-    if stamp.exists() and json.loads(stamp.read_text()) == bf._recipe(w, queries) and (seq / "meta.json").exists():
-        return seq
+    if stamp.exists() and (seq / "meta.json").exists():
+        have, want = json.loads(stamp.read_text()), bf._recipe(w, queries)
+        if have == want:
+            return seq
+        if stale and {k: v for k, v in have.items() if k != "simulator_sha256"} == \
+                {k: v for k, v in want.items() if k != "simulator_sha256"}:
+            print(f"{w.name}: reusing the sequence of an older simulator source (--stale)")
+            return seq
     made = bf.prepare(w, work, data, queries, print)
     return made if isinstance(made, str) else made[0]
 
@@ -128,6 +136,8 @@ def main(argv=None) -> int:
     ap.add_argument("--data", type=Path, default=None, help="meshes and tiles (as bench_foreign)")
     ap.add_argument("--queries", type=int, default=40)
     ap.add_argument("--cache", type=Path, default=None, help="range-image cache (default WORK/.images)")
+    ap.add_argument("--stale", action="store_true",
+                    help="reuse cached worlds made by another simulator source (labels as they were made)")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
     import tempfile
@@ -148,7 +158,7 @@ def main(argv=None) -> int:
     for n in names:
         if n not in by_name:
             raise SystemExit(f"unknown world {n!r}")
-        seq = _sequence(by_name[n], work, data, a.queries)
+        seq = _sequence(by_name[n], work, data, a.queries, a.stale)
         if isinstance(seq, str):
             print(f"{n}: skipped ({seq})")
             continue

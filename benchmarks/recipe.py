@@ -106,6 +106,14 @@ CLASSIFIER_WORLDS: list[tuple[str, str, int, float | None, str | None]] = [
     ("winding-1", "winding", 1, None, None),
     ("winding-2", "winding", 2, None, None),
     ("winding-3", "winding", 3, None, None),
+    # Junctions whose side arms are short dead-end crosscuts (the `crosscuts` preset), as on the real meshes where the
+    # classifier missed junctions (docs/tuning.md, "classifier"; bench_classifier_worlds.py).
+    ("crosscuts-0", "crosscuts", 0, None, None),
+    ("crosscuts-1", "crosscuts", 1, None, None),
+    ("crosscuts-2", "crosscuts", 2, None, None),
+    ("crosscuts-3", "crosscuts", 3, None, None),
+    ("crosscuts-4", "crosscuts", 4, None, None),
+    ("crosscuts-5", "crosscuts", 5, None, None),
 ]
 # Left out of the classifier's data, measured (added to the above, same benchmark): pittsburgh-0 (room and pillar,
 # 4-way junctions on a grid) lowered held-out macro recall 0.882 → 0.866, jinchuan (a scanned point map) → 0.859.

@@ -258,12 +258,14 @@ def test_procedural_presets_have_their_topology():
         assert 3.0 <= s["width_m"][0] and s["width_m"][1] <= 10.0, name
         if name == "corridor":
             assert s["junctions"] == 0 and 130 <= s["length_m"] <= 170
-        elif name == "mine":
+        elif name in ("mine", "mine-large"):
             assert s["junctions"] >= 6 and s["width_m"][1] > 6.0
         elif name == "tunnel":
             assert s["junctions"] >= 2 and s["length_m"] >= 200
         elif name == "winding":
             assert s["junctions"] >= 1 and s["length_m"] >= 180 and len(g.features) >= 5
+        elif name == "crosscuts":
+            assert s["junctions"] >= 2 and s["dead_ends"] >= s["junctions"] + 1
         else:
             assert s["junctions"] == 1
 
@@ -423,3 +425,23 @@ def test_platforms_height_and_attitude():
     assert np.all((z_ground > 0.5) & (z_ground < 0.7))  # flat floor at z = 0
     assert np.all((z_aerial >= 1.0) & (z_aerial <= 2.5)) and np.ptp(z_aerial) > 0.3
     assert 0.5 < att_ground < 3.0 and att_aerial > att_ground
+
+
+def test_crosscuts_junctions_have_short_dead_end_arms_labelled_junction_at_the_node():
+    # The preset's point: junctions whose side arm is a 5–12 m dead end (the other presets' branches are 15 m and
+    # longer), labelled junction at the node by the one label rule, straight at the main drift's far ends.
+    g = WORLD_PRESETS["crosscuts"].make_graph(np.random.default_rng(np.random.SeedSequence([0, 1])))
+    adj, deg = g.adjacency(), g.degree
+    for j in g.junction_nodes():
+        arms = []
+        for first, _ in adj[j]:
+            prev, node, length = j, first, float(np.linalg.norm(g.nodes[first, :2] - g.nodes[j, :2]))
+            while deg[node] == 2:
+                (a, _), (b, _) = adj[node]
+                prev, node = node, (b if a == prev else a)
+                length += float(np.linalg.norm(g.nodes[node, :2] - g.nodes[prev, :2]))
+            arms.append((length, int(deg[node])))
+        stubs = [length for length, end in arms if end == 1 and 5.0 - 1e-6 <= length <= 12.0 + 1e-6]
+        assert stubs, arms
+    labels = label_positions(g, g.nodes[g.junction_nodes()])
+    assert labels == ["junction"] * len(g.junction_nodes())

@@ -1,8 +1,9 @@
 """Synthetic subterranean worlds, LiDAR ray casting and simulated sequences (docs/design.md, "Sequence folder").
 
 Worlds: procedural presets (``WORLD_PRESETS``: tunnel, mine, mine-large, corridor, tiny-tunnel, t-junction,
-winding), mesh files (.stl .obj .dae .ply), scanned point maps (.pcd, splatted into a surface) and folders of cave
-tiles composed on a grid. Each world is a surface (ray-cast with Embree) and a drift graph (routes and topology labels).
+winding, crosscuts), mesh files (.stl .obj .dae .ply), scanned point maps (.pcd, splatted into a surface) and folders
+of cave tiles composed on a grid. Each world is a surface (ray-cast with Embree) and a drift graph (routes and
+topology labels).
 
     from threedeg.sim import simulate_sequence, WORLD_PRESETS
     simulate_sequence("tiny-tunnel", Path("seq"), seed=0)

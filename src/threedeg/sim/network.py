@@ -384,6 +384,48 @@ def t_junction(rng: np.random.Generator, style: DriftStyle, main_m: float = 36.0
     return b.graph()
 
 
+def _stub(b: _Builder, start: int, heading: float, length: float, section, step: float) -> None:
+    """A straight dead-end drift of `length` from node `start`."""
+    cur, done = start, 0.0
+    while done < length - 1e-6:
+        d = min(step, length - done)
+        nxt = b.node(b.nodes[cur] + d * np.array([np.cos(heading), np.sin(heading), 0.0]))
+        b.edge(cur, nxt, section)
+        cur, done = nxt, done + d
+
+
+def crosscut_drift(rng: np.random.Generator, style: DriftStyle, length_m: tuple[float, float] = (50.0, 80.0),
+                   stub_m: tuple[float, float] = (5.0, 12.0), spacing_m: tuple[float, float] = (10.0, 18.0),
+                   cross_prob: float = 0.3) -> DriftGraph:
+    """A drift with short dead-end crosscuts off it (the ``crosscuts`` preset): junctions whose side arms are
+    5–12 m stubs, on alternating sides every 10–18 m, some crossing the drift (a stub either side). Real drives
+    have such junctions (a real mine mesh's branch, a pillar grid's short arms); the other presets' branches are
+    15 m and longer."""
+    b = _Builder(rng, style)
+    sec = b.draw_section()
+    step = 3.0
+    n = round(rng.uniform(*length_m) / step)
+    heading = float(rng.uniform(-np.pi, np.pi))
+    grade = float(rng.uniform(-0.03, 0.03))
+    chain, headings = [b.node([0.0, 0.0, 0.0])], [heading]
+    for _ in range(n):
+        heading += np.radians(rng.normal(0, 4))
+        chain.append(b.node(b.nodes[chain[-1]] + step * np.array([np.cos(heading), np.sin(heading), grade])))
+        headings.append(heading)
+        b.edge(chain[-2], chain[-1], sec)
+        b.maybe_niche(0.5 * (b.nodes[chain[-2]] + b.nodes[chain[-1]]), heading, sec)
+    k = round(rng.uniform(8.0, 16.0) / step)
+    side = float(rng.choice([-1.0, 1.0]))
+    while k < n - 2:
+        for s in [side, -side] if rng.random() < cross_prob else [side]:
+            sec_s = b.draw_section(width=float(rng.uniform(0.8, 1.0)) * sec[0])
+            h = headings[k] + s * np.radians(rng.uniform(60, 120))
+            _stub(b, chain[k], h, float(rng.uniform(*stub_m)), sec_s, step)
+        side = -side
+        k += max(2, round(rng.uniform(*spacing_m) / step))
+    return b.graph()
+
+
 def tiny_tunnel(rng: np.random.Generator, style: DriftStyle) -> DriftGraph:
     """≈40 m drift with a bend and a Y/T branch of ≈15 m: ≈70 m of travel with the return."""
     b = _Builder(rng, style)

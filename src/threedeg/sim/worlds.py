@@ -9,6 +9,8 @@ Presets (procedural, in the spirit of the 3DEG paper's three maps, plus tiny one
   t-junction  a straight drift with a perpendicular branch in the middle
   winding     a drift network of many sharp bends cut wide (bays at corners, stubs past them), passing bays, T/Y
               junctions: wide places that are not junctions, so a classifier learns the openings, not the width
+  crosscuts   a 50–80 m drift with dead-end crosscuts of 5–12 m every 10–18 m: junctions whose side arms are short,
+              as in real drives, for the classifier's data
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ _TINY_STYLE = DriftStyle(width_m=(4.0, 6.0), wall_height_m=(2.8, 3.6), roughness
 
 _WINDING_STYLE = DriftStyle(width_m=(3.5, 6.0), wall_height_m=(2.8, 4.0), roughness_m=(0.1, 0.3), niche_prob=0.06,
                             bend_bay_prob=0.7, passing_bay_prob=0.03)
+_CROSSCUT_STYLE = DriftStyle(width_m=(4.0, 6.0), wall_height_m=(2.8, 4.2), roughness_m=(0.1, 0.3), niche_prob=0.06)
 _WINDING_GROWTH = GrowthConfig(target_length_m=220.0, drift_length_m=(10.0, 25.0), style=_WINDING_STYLE,
                                events=(("T", 0.22), ("X", 0.05), ("Y", 0.13), ("turn", 0.45), ("end", 0.15)))
 
@@ -103,6 +106,8 @@ WORLD_PRESETS: dict[str, WorldPreset] = {
                               lambda rng: net.t_junction(rng, _TINY_STYLE), tiny=True),
     "winding": WorldPreset("many sharp bends cut wide (bays, stubs past corners), passing bays, T/Y junctions",
                            _winding),
+    "crosscuts": WorldPreset("a drift with dead-end crosscuts of 5–12 m: junctions with short side arms",
+                             lambda rng: net.crosscut_drift(rng, _CROSSCUT_STYLE)),
 }
 
 
