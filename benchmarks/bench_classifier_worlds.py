@@ -1,8 +1,8 @@
 """Why the straight / junction / turn classifier fails on real geometry: per world, its confusion matrices and its
 junction recall by distance from the junction.
 
-    python benchmarks/bench_classifier_worlds.py [--model DIR ...] [--worlds a,b] [--own DATA] [--work DIR] [--stale]
-                                                  [--json F]
+    python benchmarks/bench_classifier_worlds.py [--model DIR ...] [--worlds a,b] [--own DATA] [--blind] [--work DIR]
+                                                  [--stale] [--json F]
 
 For each open world of benchmarks/bench_foreign.py (the sequences it simulated and cached in --work; made the
 same way when missing) and, with --own, each validation world of benchmarks/recipe.py in DATA, every model's
@@ -11,7 +11,8 @@ classes: the same figures) and of its map places. Printed per world and model: m
 and the confusion matrix (rows true, columns predicted) of scans and of places; and, of the samples labelled
 junction, the share called junction / straight / turn by how far they are from the junction's node past the
 half width of its widest drift (the label rule's radius is that half width + ``junction_margin_m``,
-threedeg.sim.labels). Blind worlds are refused: their failures are not to be studied.
+threedeg.sim.labels). Blind worlds are not studied: --blind scores them alone (scans only), for the one
+measurement after every choice is made.
 """
 
 from __future__ import annotations
@@ -89,11 +90,13 @@ def junction_by_distance(pred: np.ndarray, labels: np.ndarray, dist: np.ndarray)
     return rows
 
 
-def score_world(name: str, seq: Path, models: dict, data: Path, cache: Path) -> dict:
+def score_world(name: str, seq: Path, models: dict, data: Path, cache: Path, study: bool = True) -> dict:
+    """Each model's scores on the world's scans and places; without `study` (blind worlds) scans only, and no
+    distances to junctions."""
     from threedeg.train.classifier import describe_sequences, scores_summary
     from threedeg.train.data import load_sequence_images
 
-    graph = _world_graph(seq, data)
+    graph = _world_graph(seq, data) if study else None
     out = {}
     for label, model in models.items():
         images = load_sequence_images(seq, model.spec, cache, workers=1)
@@ -102,11 +105,12 @@ def score_world(name: str, seq: Path, models: dict, data: Path, cache: Path) -> 
         dist = past_half_width(graph, xyz) if graph is not None else np.full(len(xyz), np.nan)
         pred = np.argmax(lq.probs, axis=1)
         r = {}
-        for kind, m in (("scans", lq.is_scan), ("places", ~lq.is_scan)):
+        for kind, m in (("scans", lq.is_scan), ("places", ~lq.is_scan))[:2 if study else 1]:
             known = m & (lq.labels >= 0)
             if known.any():
                 r[kind] = {**scores_summary(lq.probs[known], lq.labels[known]), "n": int(known.sum()),
-                           "junction_by_distance": junction_by_distance(pred[known], lq.labels[known], dist[known])}
+                           "junction_by_distance": junction_by_distance(pred[known], lq.labels[known], dist[known])
+                           if study else []}
         out[label] = r
     return out
 
@@ -118,20 +122,20 @@ def show(name: str, res: dict) -> None:
             conf = "; ".join(" ".join(str(x) for x in row) for row in s["confusion"])
             print(f"{name:<26} {label:<14} {kind:<6} n={s['n']:<4} macro {s['macro_recall']:.3f} ({per}) "
                   f"confusion [{conf}]")
+            if not s["junction_by_distance"]:
+                continue
             jb = " | ".join(f"{b['from_m']:g}..{b['to_m']:g} m n={b['n']}: J {b['junction']:.2f} S {b['straight']:.2f}"
                             f" T {b['turn']:.2f}" for b in s["junction_by_distance"])
             print(f"{'':<26} {'':<14} {'':<6} junction-labelled, by distance past the half width: {jb}")
 
 
-def main(argv=None) -> int:
-    import bench_foreign as bf
-
-    from threedeg.model.runtime import DescriptorModel
-
+def _args(argv):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", type=Path, nargs="*", default=[], help="model folders (default: the shipped one)")
     ap.add_argument("--worlds", default=None, help="comma-separated open worlds of bench_foreign (default: all open)")
     ap.add_argument("--own", type=Path, default=None, help="DATA folder: add recipe.VAL_WORLDS found in it")
+    ap.add_argument("--blind", action="store_true",
+                    help="score the blind worlds instead (scans only, no study): once, after every choice is made")
     ap.add_argument("--work", type=Path, default=None, help="bench_foreign's cache of worlds")
     ap.add_argument("--data", type=Path, default=None, help="meshes and tiles (as bench_foreign)")
     ap.add_argument("--queries", type=int, default=40)
@@ -139,20 +143,30 @@ def main(argv=None) -> int:
     ap.add_argument("--stale", action="store_true",
                     help="reuse cached worlds made by another simulator source (labels as they were made)")
     ap.add_argument("--json", type=Path, default=None)
-    a = ap.parse_args(argv)
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> int:
     import tempfile
 
+    import bench_foreign as bf
+
+    from threedeg.model.runtime import DescriptorModel
+
+    a = _args(argv)
     work = a.work or Path(tempfile.gettempdir()) / "work" / "foreign"
     data = bf.data_root(a.data)
-    names = a.worlds.split(",") if a.worlds else [w.name for w in bf.WORLDS if w.name not in bf.BLIND_WORLDS]
-    blind = [n for n in names if n in bf.BLIND_WORLDS]
-    if blind:
-        raise SystemExit(f"blind worlds are not studied here: {', '.join(blind)}")
+    if a.blind:
+        names = list(bf.BLIND_WORLDS)
+    else:
+        names = a.worlds.split(",") if a.worlds else [w.name for w in bf.WORLDS if w.name not in bf.BLIND_WORLDS]
+        blind = [n for n in names if n in bf.BLIND_WORLDS]
+        if blind:
+            raise SystemExit(f"blind worlds are not studied here: {', '.join(blind)} (--blind scores them)")
     folders = [m for m in a.model] or [Path(__file__).resolve().parents[1] / "src/threedeg/data/models/default"]
-    models = {}
-    for f in folders:
-        models[f.name] = DescriptorModel.load(f)
-        models[f.name].set_threads(1)
+    models = {f.name: DescriptorModel.load(f) for f in folders}
+    for m in models.values():
+        m.set_threads(1)
     by_name = {w.name: w for w in bf.WORLDS}
     seqs = {}
     for n in names:
@@ -163,13 +177,13 @@ def main(argv=None) -> int:
             print(f"{n}: skipped ({seq})")
             continue
         seqs[n] = seq
-    if a.own is not None:
+    if a.own is not None and not a.blind:
         from recipe import VAL_WORLDS
 
         seqs.update({n: a.own / n for n, *_ in VAL_WORLDS if (a.own / n / "meta.json").exists()})
     results = {}
     for n, seq in seqs.items():
-        results[n] = score_world(n, seq, models, data, a.cache or work / ".images")
+        results[n] = score_world(n, seq, models, data, a.cache or work / ".images", study=not a.blind)
         show(n, results[n])
     if a.json:
         a.json.write_text(json.dumps(results, indent=2, default=float))
