@@ -185,11 +185,13 @@ def test_refit_keeps_a_shipped_cards_why_block_first(world, model_dir, tmp_path)
     shutil.copytree(model_dir, src)
     card = (src / "MODEL_CARD.md").read_text()
     title, _, rest = card.partition("\n")
-    (src / "MODEL_CARD.md").write_text(f"{title}\n\n**Why this model ships** — it measured best.\n\n| a | b |\n{rest}")
+    # as the shipped card opens: the heading dated inside the bold
+    why = "**Why this model ships (21 Dec)** — it measured best."
+    (src / "MODEL_CARD.md").write_text(f"{title}\n\n{why}\n\n| a | b |\n{rest}")
     write_manifest(src, json.loads((src / "config.json").read_text()))
     refit_classifier(src, [seq], tmp_path / "out", [seq], ClassifierFitConfig(steps=50, hidden=16), **QUIET)
     paragraphs = (tmp_path / "out" / "MODEL_CARD.md").read_text().split("\n\n")
-    assert paragraphs[1].startswith("**Why this model ships**")
+    assert paragraphs[1].startswith("**Why this model ships (21 Dec)**")
     assert paragraphs[2].startswith("**Classifier re-fitted on frozen q**") and paragraphs[3].startswith("| a | b |")
 
 

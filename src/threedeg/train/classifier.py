@@ -261,7 +261,7 @@ def _mark_card_refitted(card: str, before: dict | None, after: dict) -> str:
             "the figures below the settings are those of the original training, the last section those of "
             "the re-fit.\n")
     body = rest.lstrip("\n")
-    if not body.startswith("**Why this model ships**"):
+    if not body.startswith("**Why this model ships"):  # "**Why this model ships (date)**" too
         return f"{title}\n\n{line}{rest}"
     end = body.find("\n\n")
     first, tail = (body, "") if end < 0 else (body[:end], body[end + 2:])
