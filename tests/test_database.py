@@ -174,3 +174,20 @@ def test_the_brute_force_index_answers_as_a_tree():
         assert np.allclose(np.linalg.norm(q[i].astype(np.float64) - x, axis=1), d, atol=1e-9)
         tie = np.flatnonzero(np.diff(d) == 0)
         assert np.all(i[tie] < i[tie + 1])  # ties by index (the tree orders them as it visits them)
+
+
+def test_registration_points_slab_by_slab_are_the_whole_maps_centroids(tiny_world):
+    """The registration map is voxelized slab by slab along x (to bound the build's memory): the same centroids as
+    small_gicp's voxel grid over the whole map, bit for bit, however many slabs."""
+    import small_gicp
+
+    from threedeg.database import registration_points
+
+    seq, _ = tiny_world
+    pts = seq.map.xyz
+    whole = np.asarray(small_gicp.voxelgrid_sampling(pts.astype(np.float64), 0.4, 1).points()[:, :3], np.float32)
+    for slab in (len(pts) + 1, len(pts) // 7, 5000):
+        parts = registration_points(pts, 0.4, slab_points=slab)
+        assert parts.shape == whole.shape
+        a, b = parts[np.lexsort(parts.T[::-1])], whole[np.lexsort(whole.T[::-1])]
+        assert np.array_equal(a, b), slab

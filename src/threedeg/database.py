@@ -134,6 +134,31 @@ def check_fov(lidar: LidarModel, model, min_overlap: float) -> None:
             f"({spec.fov_down_deg:+.1f}°…{spec.fov_up_deg:+.1f}°): train or fine-tune a model for this sensor")
 
 
+def registration_points(points: np.ndarray, voxel_m: float, slab_points: int = 1 << 20) -> np.ndarray:
+    """(M, 3) float32 voxel centroids of the map (small_gicp.voxelgrid_sampling), slab by slab along x: its float64
+    copy and small_gicp's own of a whole 9 M-point map were 0.5 GB. Slabs end on voxel boundaries, computed as
+    small_gicp computes a point's voxel (floor of x / voxel in float64), so no voxel is split between two and
+    each keeps its points' order: the centroids are the whole map's."""
+    pts = np.asarray(points, dtype=np.float32)[:, :3]
+    if len(pts) <= slab_points:
+        slabs, count = None, 1
+    else:
+        column = np.floor(pts[:, 0].astype(np.float64) * (1.0 / voxel_m)).astype(np.int64)
+        column -= column.min()
+        # Whole voxel columns to a slab, about slab_points points each: a table from column to slab.
+        per_column = np.bincount(column)
+        table = (np.cumsum(per_column) - per_column) // slab_points
+        count = int(table[-1]) + 1
+        slabs = table.astype(np.int16 if count < 1 << 15 else np.int32)[column]
+        del column
+    parts = []
+    for k in range(count):
+        part = (pts if slabs is None else pts[slabs == k]).astype(np.float64)
+        if len(part):
+            parts.append(np.asarray(small_gicp.voxelgrid_sampling(part, voxel_m, 1).points()[:, :3], np.float32))
+    return np.ascontiguousarray(np.concatenate(parts) if parts else np.zeros((0, 3), np.float32))
+
+
 def floor_height(points_local: np.ndarray, radius_m: float = 10.0) -> float:
     """Height of the sensor above the floor seen in a sensor-frame cloud: minus a low percentile of z among
     the points below the sensor within ``radius_m`` horizontally (NaN when too few). A ground robot maps
@@ -254,10 +279,7 @@ class PlaceDatabase:
         poses = np.ascontiguousarray(trajectory.poses[keep], dtype=np.float64)
         _check_build_size(model, poses[:, :3, 3])
         _check_places_in_map(pts, poses[:, :3, 3], config.partition.radius_m)
-        # The registration map first: its voxel grid needs a float64 copy of the map and small_gicp's own,
-        # which beside the partitioner's cells would set the build's peak memory.
-        map_ds = np.ascontiguousarray(small_gicp.voxelgrid_sampling(
-            pts.astype(np.float64), config.refine.map_voxel_m, 1).points()[:, :3], dtype=np.float32)
+        map_ds = registration_points(pts, config.refine.map_voxel_m)
         partitioner = MapPartitioner(pts, lidar, config.partition)
 
         def place(pose: np.ndarray):

@@ -61,14 +61,19 @@ def _flat_keys(x: np.ndarray, y: np.ndarray, z: np.ndarray, size_m: float):
     dims (3,). Built in place: a map's worth of int64 temporaries is what bounds the preparation's memory."""
     keys = []
     for a in (x, y, z):
-        k = np.floor(a / size_m).astype(np.int64)
-        keys.append(k)
-    lo = np.array([k.min() for k in keys]) if len(x) else np.zeros(3, np.int64)
+        # Per axis in int32 where the map's extent allows (a 9 M-point map's three int64 axes were 214 MB).
+        k = np.floor(a / size_m)
+        small = len(x) == 0 or max(abs(float(k.min())), abs(float(k.max()))) < 2 ** 30
+        keys.append(k.astype(np.int32 if small else np.int64))
+        del k
+    lo = np.array([int(k.min()) for k in keys], dtype=np.int64) if len(x) else np.zeros(3, np.int64)
     for k, m in zip(keys, lo):
-        k -= m
-    dims = np.array([k.max() + 1 for k in keys]) if len(x) else np.ones(3, np.int64)
-    flat, ky, kz = keys
+        k -= k.dtype.type(m)
+    dims = np.array([int(k.max()) + 1 for k in keys], dtype=np.int64) if len(x) else np.ones(3, np.int64)
+    kx, ky, kz = keys
     del keys
+    flat = kx.astype(np.int64)
+    del kx
     flat *= dims[1]
     flat += ky
     del ky
@@ -86,8 +91,12 @@ def _stable_order(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if n == 0 or int(keys.max()) >= 1 << (63 - bits):
         order = np.argsort(keys, kind="stable")
         return order, keys.take(order)
-    packed = np.left_shift(keys, bits)
-    packed |= np.arange(n)
+    # In place, and the indices added a block at a time: a map's worth of int64 temporaries fewer (the caller's
+    # keys are consumed).
+    packed = np.left_shift(keys, bits, out=keys)
+    block = 1 << 20
+    for start in range(0, n, block):
+        packed[start:start + block] |= np.arange(start, min(start + block, n), dtype=np.int64)
     packed.sort()
     keys_sorted = packed >> bits
     packed &= (1 << bits) - 1

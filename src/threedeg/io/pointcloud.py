@@ -50,11 +50,13 @@ def read_points(path: str | Path, allow_empty: bool = False) -> PointCloud:
         raise InputError(f"{path}: unknown point-cloud format '{suffix}' (use {', '.join(SUFFIXES)})")
     require_regular_file(path)
     try:
-        data = path.read_bytes()
+        # A compressed PCD map is read block by block (each freed once decoded): a 9 M-point map held whole,
+        # its compressed copy and its columns at once peaked at 570 MB.
+        data = None if suffix == ".pcd" else path.read_bytes()
     except OSError as exc:
         raise InputError(f"{path}: cannot read ({exc.strerror or exc})") from None
     try:
-        cloud = readers[suffix](data)
+        cloud = _read_pcd_file(path) if data is None else readers[suffix](data)
     except InputError as exc:
         raise InputError(f"{path}: {exc}") from None
     except (ValueError, IndexError, KeyError, TypeError, UnicodeDecodeError, OverflowError, MemoryError) as exc:
@@ -203,7 +205,30 @@ def _pcd_binary(body: bytes, uniq, dtypes, n_points: int) -> dict[str, np.ndarra
     return {n: (arr[n] if arr[n].ndim == 1 else arr[n][:, 0]) for n in uniq}
 
 
-def _pcd_compressed(body: bytes, uniq, dtypes, n_points: int) -> dict[str, np.ndarray]:
+def _read_pcd_file(path: Path) -> PointCloud:
+    """``_read_pcd`` of a file; a binary_compressed block is read on its own, so that the file is never held
+    twice (bytes cannot be sliced without a copy, and python-lzf takes no memoryview)."""
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+        try:
+            header, pos = _pcd_header(head)
+        except InputError:
+            if len(head) < 1 << 16:
+                raise
+            header = None  # a header longer than 64 KiB: read as a whole (and refused there if it is bad)
+        if header is None or header["DATA"][0].lower() != "binary_compressed":
+            f.seek(0)
+            return _read_pcd(f.read())
+        uniq, dtypes, _, n_points = _pcd_layout(header)
+        f.seek(pos)
+        cols = _pcd_compressed(f.read(8), uniq, dtypes, n_points, block_from=f)
+    names_clean = [n for n in uniq if not n.startswith("_pad")]
+    return _split_fields(names_clean, {n: cols[n] for n in names_clean})
+
+
+def _pcd_compressed(body: bytes, uniq, dtypes, n_points: int, block_from=None) -> dict[str, np.ndarray]:
+    """``body``: the 8-byte sizes and the compressed block, or the sizes alone and ``block_from`` a file
+    positioned at the block."""
     import lzf
 
     if len(body) < 8:
@@ -212,13 +237,15 @@ def _pcd_compressed(body: bytes, uniq, dtypes, n_points: int) -> dict[str, np.nd
     expected = sum(np.dtype(dt).itemsize * c for dt, c in dtypes) * n_points
     if raw_size != expected:
         raise InputError(f"header says {n_points} points ({expected} bytes), compressed block holds {raw_size}")
-    if len(body) < 8 + comp_size:
-        raise InputError("compressed block is truncated")
     # LZF turns at most 3 input bytes into 264 output bytes (a maximal back-reference), so a larger
     # stated size is a lie; refusing it keeps a 100-byte file from allocating gigabytes.
     if raw_size > 88 * int(comp_size) + 32:
         raise InputError(f"compressed block of {comp_size} bytes cannot hold the stated {raw_size} bytes")
-    raw = lzf.decompress(bytes(body[8:8 + comp_size]), int(raw_size)) if raw_size else b""
+    block = bytes(body[8:8 + comp_size]) if block_from is None else block_from.read(int(comp_size))
+    if len(block) < comp_size:
+        raise InputError("compressed block is truncated")
+    raw = lzf.decompress(block, int(raw_size)) if raw_size else b""
+    del block  # the compressed copy is not needed once decoded
     if raw is None or len(raw) != raw_size:
         raise InputError("compressed block does not decompress to its stated size")
     cols: dict[str, np.ndarray] = {}
