@@ -160,8 +160,8 @@ def config():
 @app.command()
 def simulate(
     world: str = typer.Argument(
-        ..., help="Built-in preset (tunnel, mine, mine-large, corridor, tiny-tunnel, t-junction, winding), a mesh file "
-        "(.stl .obj .ply .dae), a point map (.pcd) or a folder of cave tiles."
+        ..., help="Built-in preset (tunnel, mine, mine-large, corridor, crosscuts, tiny-tunnel, t-junction, winding), "
+        "a mesh file (.stl .obj .ply .dae), a point map (.pcd) or a folder of cave tiles."
     ),
     out: Path = typer.Option(..., "--out", help="Sequence folder to write."),
     seed: int = typer.Option(0, help="Random seed; the same seed gives the same files."),

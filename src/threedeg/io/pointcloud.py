@@ -59,6 +59,8 @@ def read_points(path: str | Path, allow_empty: bool = False) -> PointCloud:
         cloud = _read_pcd_file(path) if data is None else readers[suffix](data)
     except InputError as exc:
         raise InputError(f"{path}: {exc}") from None
+    except OSError as exc:  # the PCD reader opens the file itself
+        raise InputError(f"{path}: cannot read ({exc.strerror or exc})") from None
     except (ValueError, IndexError, KeyError, TypeError, UnicodeDecodeError, OverflowError, MemoryError) as exc:
         raise InputError(f"{path}: malformed {suffix[1:].upper()} file ({exc})") from None
     cloud = cloud.finite()
