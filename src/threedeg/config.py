@@ -88,6 +88,7 @@ class RivalConfig:
     shift_step_m: float = 1.0
     shift_attempts: int = 2  # shifted registrations at most (beside ``attempts``)
     shift_candidates: int = 12  # best pre-scored shifts whose exact overlap is compared
+    shift_probe_points: int = 100  # scan points the shifts are pre-scored on
     # A grid alias is a translation of the whole view: it overlaps the scan before registration nearly as well
     # as the answer does, where a drift's own shifted views (a tunnel moved along its axis) overlap less.
     shift_overlap_ratio: float = 0.95

@@ -45,6 +45,7 @@ from threedeg.refine import (
     coarse_poses,
     prepare_scan,
     probe_fitnesses,
+    probe_points,
     refine,
     refine_paper,
     relative_pose_error,
@@ -560,15 +561,13 @@ class Relocalizer:
         seeds = np.repeat(accepted.pose[None], len(grid), axis=0)
         seeds[:, :2, 3] += grid
         near = self.prepared.near_grid(self.search.prescore_m)
-        scores = near.share_near(probe, seeds)
-        floor = cfg.prescore_ratio * float(near.share_near(probe, accepted.pose[None])[0])
-        picked: list[int] = []
-        for j in np.lexsort((np.arange(len(grid)), -scores)):
-            if scores[j] < floor or len(picked) >= cfg.shift_candidates:
-                break
-            # one seed per basin: registration from seeds this near each other lands alike
-            if all(np.linalg.norm(grid[j] - grid[k]) >= cfg.seed_m for k in picked):
-                picked.append(int(j))
+        few = probe_points(probe, cfg.shift_probe_points)
+        scores = near.share_near(few, seeds)
+        floor = cfg.prescore_ratio * float(near.share_near(few, accepted.pose[None])[0])
+        order = np.lexsort((np.arange(len(grid)), -scores))
+        order = order[scores[order] >= floor]
+        # one seed per basin: registration from seeds this near each other lands alike
+        picked = [int(order[k]) for k in _apart(seeds[order], cfg.shift_candidates, cfg.seed_m, 180.0)]
         if not picked:
             return []
         positions = self.db.poses[:, :3, 3]
@@ -664,18 +663,20 @@ def _apart(seeds: np.ndarray, most: int, min_m: float, min_deg: float) -> list[i
     """Indices of up to ``most`` of (H, 4, 4) ``seeds``, in order, none within min_m and min_deg of one picked
     before it (``_near``'s test, on positions and headings, for a few hundred seeds at once)."""
     picked: list[int] = []
-    if len(seeds) == 0:
+    seeds = seeds[:most * 4]  # enough to find `most` apart (few seeds repeat one another); the tests are pairwise
+    if len(seeds) == 0 or most <= 0:
         return picked
     pos, heading = seeds[:, :3, 3], yaw_of_rotation(seeds[:, :3, :3])
+    near = np.linalg.norm(pos[:, None] - pos[None], axis=2) <= min_m
+    near &= np.degrees(np.abs(wrap_angle(heading[:, None] - heading[None]))) <= min_deg
+    gone = np.zeros(len(seeds), dtype=bool)
     for k in range(len(seeds)):
+        if gone[k]:
+            continue
+        picked.append(k)
         if len(picked) >= most:
             break
-        if picked:
-            near = (np.linalg.norm(pos[picked] - pos[k], axis=1) <= min_m) & \
-                   (np.degrees(np.abs(wrap_angle(heading[picked] - heading[k]))) <= min_deg)
-            if near.any():
-                continue
-        picked.append(k)
+        gone |= near[k]
     return picked
 
 
