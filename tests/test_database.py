@@ -191,3 +191,25 @@ def test_registration_points_slab_by_slab_are_the_whole_maps_centroids(tiny_worl
         assert parts.shape == whole.shape
         a, b = parts[np.lexsort(parts.T[::-1])], whole[np.lexsort(whole.T[::-1])]
         assert np.array_equal(a, b), slab
+
+
+def test_a_build_cut_by_worker_processes_equals_one_cut_in_this_process(tiny_world):
+    """Submaps are cut in forked worker processes where the platform forks: the database is the same, array for
+    array, as one cut by a single worker, and the pool is gone afterwards."""
+    import multiprocessing as mp
+    from dataclasses import replace
+
+    from threedeg.database import DatabaseConfig, PlaceDatabase
+
+    if "fork" not in mp.get_all_start_methods():
+        pytest.skip("this platform does not fork")
+    seq, _ = tiny_world
+    cfg = DatabaseConfig()
+    one = PlaceDatabase.build(seq.map.xyz, seq.map_trajectory, None, lidar=seq.lidar,
+                              config=replace(cfg, partition=replace(cfg.partition, workers=1)))
+    two = PlaceDatabase.build(seq.map.xyz, seq.map_trajectory, None, lidar=seq.lidar,
+                              config=replace(cfg, partition=replace(cfg.partition, workers=2)))
+    assert len(one) >= 16  # enough places for the process pool
+    for name in ("q", "w", "classes", "floor_heights", "poses", "map_points"):
+        assert np.array_equal(getattr(one, name), getattr(two, name)), name
+    assert not mp.active_children()

@@ -134,6 +134,59 @@ def check_fov(lidar: LidarModel, model, min_overlap: float) -> None:
             f"({spec.fov_down_deg:+.1f}°…{spec.fov_up_deg:+.1f}°): train or fine-tune a model for this sensor")
 
 
+_FORKED: tuple | None = None  # (partitioner, model) of the build under way, inherited by its forked workers
+
+
+def _image_and_height(partitioner, model, pose: np.ndarray):
+    """A place's range image and the sensor's height above the floor there."""
+    submap = partitioner.submap(pose)
+    return model.image(submap), floor_height(submap)
+
+
+def _forked_image_and_height(pose: np.ndarray):
+    return _image_and_height(*_FORKED, pose)
+
+
+def _quiet_worker() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the build's to handle: it stops the pool
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # never the parent's clean-up handler in a child
+
+
+class _SubmapPool:
+    """Cuts submaps for the build: forked worker processes where the platform forks (a thread spends most of a
+    submap holding the GIL: two threads did 1.3x the work of one, two processes 1.7x, the same images), else
+    threads. ``submit(pose).get()``, in the order submitted."""
+
+    def __init__(self, partitioner, model, workers: int, places: int):
+        global _FORKED
+        import multiprocessing as mp
+
+        self._args, self._processes, self._threads = (partitioner, model), None, None
+        if workers > 1 and places >= 8 * workers and "fork" in mp.get_all_start_methods():
+            _FORKED = self._args
+            self._processes = mp.get_context("fork").Pool(workers, initializer=_quiet_worker)
+        else:
+            self._threads = ThreadPoolExecutor(max(1, workers))
+
+    def submit(self, pose: np.ndarray):
+        if self._processes is not None:
+            return self._processes.apply_async(_forked_image_and_height, (pose,))
+        future = self._threads.submit(_image_and_height, *self._args, pose)
+        future.get = future.result
+        return future
+
+    def close(self) -> None:
+        global _FORKED
+        if self._processes is not None:
+            self._processes.terminate()
+            self._processes.join()
+            _FORKED = None
+        else:
+            self._threads.shutdown(wait=True, cancel_futures=True)
+
+
 def registration_points(points: np.ndarray, voxel_m: float, slab_points: int = 1 << 20) -> np.ndarray:
     """(M, 3) float32 voxel centroids of the map (small_gicp.voxelgrid_sampling), slab by slab along x: its float64
     copy and small_gicp's own of a whole 9 M-point map were 0.5 GB. Slabs end on voxel boundaries, computed as
@@ -282,24 +335,20 @@ class PlaceDatabase:
         map_ds = registration_points(pts, config.refine.map_voxel_m)
         partitioner = MapPartitioner(pts, lidar, config.partition)
 
-        def place(pose: np.ndarray):
-            submap = partitioner.submap(pose)
-            return model.image(submap), floor_height(submap)
-
         qs, ws, cls_probs, heights = [], [], [], []
         n, batch = len(poses), max(1, config.batch_size)
-        # Worker threads cut submaps (numpy lets go of the GIL inside its loops) while this thread describes
-        # the batch before (onnxruntime runs without the GIL): both cores stay busy through the whole build.
-        # At most a few batches are cut ahead, so the images waiting for the network stay few.
-        pool = ThreadPoolExecutor(max(1, config.partition.workers))
+        # Worker processes (or threads) cut submaps while this thread describes the batch before (onnxruntime runs
+        # without the GIL): both cores stay busy through the whole build. At most a few batches are cut ahead, so
+        # the images waiting for the network stay few.
+        pool = _SubmapPool(partitioner, model, config.partition.workers, n)
         try:
             pending: deque = deque()
             submitted = 0
             for start in range(0, n, batch):
                 while submitted < n and submitted < start + 3 * batch:
-                    pending.append(pool.submit(place, poses[submitted]))
+                    pending.append(pool.submit(poses[submitted]))
                     submitted += 1
-                done = [pending.popleft().result() for _ in range(min(batch, n - start))]
+                done = [pending.popleft().get() for _ in range(min(batch, n - start))]
                 heights.extend(h for _, h in done)
                 desc = model.describe(np.stack([im for im, _ in done]).astype(np.float32))
                 qs.append(np.asarray(desc.q, np.float32))
@@ -310,7 +359,7 @@ class PlaceDatabase:
                     progress(start + len(done), n)
             t_describe = time.perf_counter()
         finally:
-            pool.shutdown(wait=True, cancel_futures=True)
+            pool.close()
         folder = model_folder(model)
         meta = {
             "places": len(poses),
