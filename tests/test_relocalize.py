@@ -461,3 +461,31 @@ def test_coarse_steps_put_the_right_seed_first_when_the_descriptor_misleads(tiny
     n = len(seq.scan_paths)
     assert first_right >= n - 1, (first_right, n)
     assert localized >= n - 1, (localized, n)
+
+
+def test_places_beyond_the_pool_are_searched_when_the_pool_fails(tiny_world):
+    """A descriptor that does not carry ranks the right place anywhere, beyond the pool too: when no seed of the
+    pool (here 5 places) verifies, the next places in q are seeded, coarse-ordered and registered."""
+    from threedeg.config import Settings
+    from threedeg.database import PlaceDatabase
+    from threedeg.geometry import pose_error
+    from threedeg.io import read_points
+    from threedeg.relocalize import Relocalizer
+
+    seq, db_path = tiny_world
+    db = PlaceDatabase.load(db_path)
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=db.q.shape).astype(np.float32)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    blind = PlaceDatabase(db.poses, db.place_ids, q, db.w, db.classes, db.map_points, db.lidar, db.model,
+                          db.model_dir, db.meta, db.config, db.floor_heights, db.calibration)
+    narrow = {"candidate_pool": 5, "max_attempts": 2, "reach_m": 0.0, "wide_attempts": 3}
+    found = {}
+    for wide in (len(db), 0):
+        reloc = Relocalizer(blind, Settings().replace(search={**narrow, "wide_pool": wide}))
+        found[wide] = sum(bool(r.success and pose_error(r.pose, truth)[0] < 0.2)
+                          for r, truth in ((reloc.locate(read_points(p).xyz), t)
+                                           for p, t in zip(seq.scan_paths, seq.scan_poses.poses)))
+    n = len(seq.scan_paths)
+    assert found[len(db)] >= n - 1, found
+    assert found[0] < found[len(db)], found  # the pool alone misses some

@@ -56,6 +56,9 @@ class SearchConfig:
     reach_step_m: float = 1.5  # grid step: within the coarse registration's basin
     reach_places: int = 10  # the best-ranked places whose seeds are moved
     reach_attempts: int = 8  # registrations of moved seeds at most
+    # When nothing verified still: the places after the pool in q, to wide_pool, coarse-ordered (coarse_*).
+    wide_pool: int = 400  # ≤ candidate_pool: off
+    wide_attempts: int = 4  # registrations of their seeds at most
     max_height_offset_m: float = 5.0  # largest seed height correction (scan vs place floor height)
     height_deadband_m: float = 0.3  # floor heights closer than this count as equal
     yaw_consensus_sigma_m: float = 0.0  # 3deg-eq: sum the trajectory neighbours' correlations (0: off)

@@ -341,6 +341,9 @@ class Relocalizer:
         if not trail.verified and not trail.degenerate_stop and self.search.reach_m > 0:
             # No place's own pose was near enough: the scan may lie off the trajectory.
             self.register_until_confident(obs, scan, self.reach(ranking, probe), trail, self.search.reach_attempts)
+        if not trail.verified and not trail.degenerate_stop and self.search.wide_pool > self.search.candidate_pool:
+            self.register_until_confident(obs, scan, self.widen(obs, scan, probe), trail, self.search.wide_attempts,
+                                          ordered=True)
         if trail.verified and self.rivals.attempts > 0:
             self.look_for_rivals(obs, scan, probe, trail)
         decision = decide(trail, self.rivals)
@@ -355,19 +358,38 @@ class Relocalizer:
         db, cfg = self.db, self.search
         dist, idx = db.index.query(obs.q, max(top_k, cfg.candidate_pool))
         dist, idx = np.atleast_1d(dist).astype(np.float64), np.atleast_1d(idx)
-        yaw, second = self._yaws(obs, idx)
+        yaw, hypotheses = self._hypotheses(obs, probe, dist, idx, 0)
         k = min(top_k, len(idx))
         candidates = [Candidate(int(db.place_ids[i]), float(d), float(y))
                       for i, d, y in zip(idx[:k], dist[:k], yaw)]
+        return Ranking(candidates, hypotheses)
+
+    def _hypotheses(self, obs: Observation, probe: np.ndarray, dist: np.ndarray, idx: np.ndarray,
+                    first_rank: int) -> tuple[np.ndarray, list[Hypothesis]]:
+        """(the yaw of each place, the hypotheses of places ``idx`` at descriptor distances ``dist``, ranked from
+        ``first_rank``, in registration order)."""
+        db, cfg = self.db, self.search
+        yaw, second = self._yaws(obs, idx)
         ranks, angles = self._seed_angles(yaw, second)
         seeds = db.poses[idx[ranks]] @ yaw_poses(angles)
         seeds[:, 2, 3] += self._height_offsets(obs, idx)[ranks]
         scores = self.prepared.near_grid(cfg.prescore_m).share_near(probe, seeds)
         priority = scores - cfg.descriptor_weight * (dist[ranks] - float(np.min(dist)))
         order = np.lexsort((np.arange(len(ranks)), -np.round(priority, 3)))  # stable: ties by rank
-        hypotheses = [Hypothesis(int(idx[ranks[h]]), int(ranks[h]), float(dist[ranks[h]]), seeds[h],
-                                 float(scores[h]), float(priority[h])) for h in order]
-        return Ranking(candidates, hypotheses)
+        return yaw, [Hypothesis(int(idx[ranks[h]]), first_rank + int(ranks[h]), float(dist[ranks[h]]), seeds[h],
+                                float(scores[h]), float(priority[h])) for h in order]
+
+    def widen(self, obs: Observation, scan, probe: np.ndarray) -> list[Hypothesis]:
+        """The places after the pool in q (to search.wide_pool), their seeds coarse-ordered (``coarse_order``):
+        where the descriptor does not carry, the right place can rank beyond the pool."""
+        cfg = self.search
+        dist, idx = self.db.index.query(obs.q, cfg.wide_pool)
+        dist, idx = np.atleast_1d(dist).astype(np.float64), np.atleast_1d(idx)
+        if len(idx) <= cfg.candidate_pool:
+            return []
+        _, hypotheses = self._hypotheses(obs, probe, dist[cfg.candidate_pool:], idx[cfg.candidate_pool:],
+                                         cfg.candidate_pool)
+        return self.coarse_order(scan, [h for h in hypotheses if h.prescore >= cfg.min_prescore])
 
     def _seed_angles(self, yaw: np.ndarray, second: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """(rank, yaw) of every hypothesis: per rank δθ, δθ + π, and the second peak where it differs from
@@ -416,7 +438,7 @@ class Relocalizer:
 
     # ------------------------------------------------------------------------------- 2. register
     def register_until_confident(self, obs: Observation, scan, hypotheses: list[Hypothesis], trail: Trail | None = None,
-                                 budget: int | None = None) -> Trail:
+                                 budget: int | None = None, ordered: bool = False) -> Trail:
         """Register hypotheses best first (into ``trail``, a new one by default) until one verifies
         confidently, ``budget`` registrations ran (search.max_attempts), or the remaining seeds are hopeless."""
         cfg = self.search
@@ -429,7 +451,7 @@ class Relocalizer:
         cut = next((k for k, h in enumerate(hypotheses) if h.prescore < cfg.min_prescore), len(hypotheses))
         later = [h for h in hypotheses[cut:] if h.prescore >= cfg.min_prescore]
         hypotheses = list(hypotheses[:cut])
-        stop, n, reordered = len(hypotheses), 0, False
+        stop, n, reordered = len(hypotheses), 0, ordered  # ordered: coarse-ordered already
         while n < len(hypotheses):
             if len(trail.attempts) - first >= budget:
                 stop = n
