@@ -429,24 +429,29 @@ def test_a_rejected_pose_that_fits_as_well_makes_the_answer_ambiguous():
     assert decision.accepted is accepted and decision.rival is near_miss and decision.reason == "ambiguous"
 
 
+def _with_random_q(db_path, seed: int):
+    """(the database, the same with random unit q for every place): a descriptor that does not carry to a map."""
+    from threedeg.database import PlaceDatabase
+
+    db = PlaceDatabase.load(db_path)
+    q = np.random.default_rng(seed).normal(size=db.q.shape).astype(np.float32)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return db, PlaceDatabase(db.poses, db.place_ids, q, db.w, db.classes, db.map_points, db.lidar, db.model,
+                             db.model_dir, db.meta, db.config, db.floor_heights, db.calibration)
+
+
 def test_coarse_steps_put_the_right_seed_first_when_the_descriptor_misleads(tiny_world):
     """A descriptor that does not carry to a map (here: random q for every place) ranks the right place
     anywhere, and a tunnel is "near the map" from anywhere in it: the pre-score cannot sort the seeds. A few
     coarse VGICP steps from each seed can: the right place comes first, moved nearer the truth, and two
     registrations are enough to localize."""
     from threedeg.config import Settings
-    from threedeg.database import PlaceDatabase
     from threedeg.geometry import pose_error
     from threedeg.io import read_points
     from threedeg.relocalize import Relocalizer
 
     seq, db_path = tiny_world
-    db = PlaceDatabase.load(db_path)
-    rng = np.random.default_rng(0)
-    q = rng.normal(size=db.q.shape).astype(np.float32)
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    blind = PlaceDatabase(db.poses, db.place_ids, q, db.w, db.classes, db.map_points, db.lidar, db.model,
-                          db.model_dir, db.meta, db.config, db.floor_heights, db.calibration)
+    _, blind = _with_random_q(db_path, seed=0)
     reloc = Relocalizer(blind, Settings().replace(search={"max_attempts": 2, "coarse_after": 1, "reach_m": 0.0}))
     first_right = localized = 0
     for path, truth in zip(seq.scan_paths, seq.scan_poses.poses):
@@ -467,18 +472,12 @@ def test_places_beyond_the_pool_are_searched_when_the_pool_fails(tiny_world):
     """A descriptor that does not carry ranks the right place anywhere, beyond the pool too: when no seed of the
     pool (here 5 places) verifies, the next places in q are seeded, coarse-ordered and registered."""
     from threedeg.config import Settings
-    from threedeg.database import PlaceDatabase
     from threedeg.geometry import pose_error
     from threedeg.io import read_points
     from threedeg.relocalize import Relocalizer
 
     seq, db_path = tiny_world
-    db = PlaceDatabase.load(db_path)
-    rng = np.random.default_rng(1)
-    q = rng.normal(size=db.q.shape).astype(np.float32)
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    blind = PlaceDatabase(db.poses, db.place_ids, q, db.w, db.classes, db.map_points, db.lidar, db.model,
-                          db.model_dir, db.meta, db.config, db.floor_heights, db.calibration)
+    db, blind = _with_random_q(db_path, seed=1)
     narrow = {"candidate_pool": 5, "max_attempts": 2, "reach_m": 0.0, "wide_attempts": 3}
     found = {}
     for wide in (len(db), 0):

@@ -24,7 +24,6 @@ import json
 import shutil
 import time
 from collections import deque
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -162,29 +161,27 @@ class _SubmapPool:
     def __init__(self, partitioner, model, workers: int, places: int):
         global _FORKED
         import multiprocessing as mp
+        from multiprocessing.pool import ThreadPool
 
-        self._args, self._processes, self._threads = (partitioner, model), None, None
-        if workers > 1 and places >= 8 * workers and "fork" in mp.get_all_start_methods():
+        self._forked = workers > 1 and places >= 8 * workers and "fork" in mp.get_all_start_methods()
+        self._args = (partitioner, model)
+        if self._forked:
             _FORKED = self._args
-            self._processes = mp.get_context("fork").Pool(workers, initializer=_quiet_worker)
+            self._pool = mp.get_context("fork").Pool(workers, initializer=_quiet_worker)
         else:
-            self._threads = ThreadPoolExecutor(max(1, workers))
+            self._pool = ThreadPool(max(1, workers))
 
     def submit(self, pose: np.ndarray):
-        if self._processes is not None:
-            return self._processes.apply_async(_forked_image_and_height, (pose,))
-        future = self._threads.submit(_image_and_height, *self._args, pose)
-        future.get = future.result
-        return future
+        if self._forked:
+            return self._pool.apply_async(_forked_image_and_height, (pose,))
+        return self._pool.apply_async(_image_and_height, (*self._args, pose))
 
     def close(self) -> None:
         global _FORKED
-        if self._processes is not None:
-            self._processes.terminate()
-            self._processes.join()
+        self._pool.terminate()
+        self._pool.join()
+        if self._forked:
             _FORKED = None
-        else:
-            self._threads.shutdown(wait=True, cancel_futures=True)
 
 
 def registration_points(points: np.ndarray, voxel_m: float, slab_points: int = 1 << 20) -> np.ndarray:

@@ -445,15 +445,27 @@ def _inliers(prepared: PreparedMap, points: np.ndarray, pose: np.ndarray, config
     return plane, idx, (d <= config.inlier_m) & (plane <= config.plane_m)
 
 
+def _probe_at(probe: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """(H·P, 3) map-frame points: the (P, 3) sensor-frame ``probe`` moved by each of (H, 4, 4) ``poses``."""
+    moved = np.asarray(probe, np.float64)[None] @ np.swapaxes(poses[:, :3, :3], 1, 2) + poses[:, None, :3, 3]
+    return moved.reshape(-1, 3)
+
+
 def probe_fitnesses(prepared: PreparedMap, probe: np.ndarray, poses: np.ndarray,
                     config: VerificationConfig = VerificationConfig()) -> np.ndarray:
     """``probe_fitness`` at each of (H, 4, 4) ``poses``, in one nearest-point lookup."""
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
     if len(poses) == 0 or len(probe) == 0:
         return np.zeros(len(poses))
-    moved = np.asarray(probe, np.float64)[None] @ np.swapaxes(poses[:, :3, :3], 1, 2) + poses[:, None, :3, 3]
-    d, plane, _ = prepared.nearest(moved.reshape(-1, 3), config.inlier_m)
+    d, plane, _ = prepared.nearest(_probe_at(probe, poses), config.inlier_m)
     return np.mean(((d <= config.inlier_m) & (plane <= config.plane_m)).reshape(len(poses), -1), axis=1)
+
+
+def probe_overlaps(prepared: PreparedMap, probe: np.ndarray, poses: np.ndarray, radius_m: float) -> np.ndarray:
+    """(H,) share of the probe points within radius_m of a map point at each of (H, 4, 4) ``poses`` (exact)."""
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    d, _ = prepared.nearest_distances(_probe_at(probe, poses), radius_m)
+    return np.mean(d.reshape(len(poses), -1) <= radius_m, axis=1)
 
 
 def probe_points(points: np.ndarray, n: int) -> np.ndarray:

@@ -45,6 +45,7 @@ from threedeg.refine import (
     coarse_poses,
     prepare_scan,
     probe_fitnesses,
+    probe_overlaps,
     probe_points,
     refine,
     refine_paper,
@@ -553,8 +554,9 @@ class Relocalizer:
                 (self._shift_seeds(obs, probe, accepted), cfg.shift_attempts, 0.0, cfg.shift_overlap_ratio, True)):
             if not away or attempts <= 0:
                 continue
-            exact = _overlap(self.prepared, probe, np.stack([reference.hypothesis.seed] + [h.seed for h in away]),
-                             self.search.prescore_m)
+            exact = probe_overlaps(self.prepared, probe,
+                                   np.stack([reference.hypothesis.seed] + [h.seed for h in away]),
+                                   self.search.prescore_m)
             penalty = weight * (np.array([h.distance for h in away]) - accepted.hypothesis.distance)
             tried = 0
             for j in np.argsort(-(exact[1:] - penalty), kind="stable"):
@@ -705,13 +707,6 @@ def _apart(seeds: np.ndarray, most: int, min_m: float, min_deg: float) -> list[i
 def _near(a: np.ndarray, b: np.ndarray, max_m: float, max_deg: float) -> bool:
     dt, dr = relative_pose_error(a, b)
     return dt <= max_m and dr <= max_deg
-
-
-def _overlap(prepared, probe: np.ndarray, seeds: np.ndarray, radius_m: float) -> np.ndarray:
-    """(H,) share of the probe points within radius_m of a map point at each of H seeds (exact, k-d tree)."""
-    moved = probe[None] @ np.swapaxes(seeds[:, :3, :3], 1, 2) + seeds[:, None, :3, 3]
-    d, _ = prepared.nearest_distances(moved.reshape(-1, 3), radius_m)
-    return np.mean(d.reshape(len(seeds), -1) <= radius_m, axis=1)
 
 
 def cmd_locate(scan: Path, db: Path, top_k: int = 10, json_out: bool = False, config: Path | None = None,
