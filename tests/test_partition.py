@@ -267,6 +267,7 @@ def test_cell_ball_on_a_wide_wall_equals_brute_force():
 def test_pipelined_build_keeps_place_order(tiny_world):
     """The database build cuts on worker threads while it describes: each place still gets its own submap's
     descriptor and floor height, in trajectory order, whatever the number of workers and the batch size."""
+    from threedeg.clean import CleaningConfig
     from threedeg.database import DatabaseConfig, PlaceDatabase, floor_height, load_model
     from threedeg.io.trajectory import Trajectory
 
@@ -278,7 +279,8 @@ def test_pipelined_build_keeps_place_order(tiny_world):
     subs = [part.submap(p) for p in poses]
     want = model.describe(np.stack([model.image(s) for s in subs]))
     for workers, batch in ((1, 16), (3, 5)):
-        config = DatabaseConfig(partition=PartitionConfig(workers=workers), batch_size=batch)
+        config = DatabaseConfig(partition=PartitionConfig(workers=workers), batch_size=batch,
+                                cleaning=CleaningConfig(haze=False))  # the raw map's submaps, as above
         db = PlaceDatabase.build(map_points, traj, model, lidar=lidar, config=config)
         assert np.array_equal(db.q, want.q) and np.array_equal(db.w, want.w)
         assert np.array_equal(db.floor_heights, np.array([floor_height(s) for s in subs], np.float32),

@@ -15,6 +15,7 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from threedeg.clean import CleaningConfig
 from threedeg.errors import InputError
 from threedeg.partition import PartitionConfig
 from threedeg.refine import RefineConfig, VerificationConfig
@@ -143,6 +144,7 @@ class Settings:
     registration: RefineConfig = field(default_factory=RefineConfig)
     partition: PartitionConfig = field(default_factory=PartitionConfig)
     build: BuildConfig = field(default_factory=BuildConfig)
+    cleaning: CleaningConfig = field(default_factory=CleaningConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
 
     def replace(self, **groups) -> Settings:

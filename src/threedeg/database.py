@@ -31,6 +31,7 @@ import numpy as np
 import small_gicp
 
 from threedeg import __version__
+from threedeg.clean import CleaningConfig, clean_map
 from threedeg.config import BuildConfig
 from threedeg.errors import InputError
 from threedeg.geometry import thin_by_distance as select_places  # build-db --spacing: consecutive places
@@ -56,6 +57,7 @@ class DatabaseConfig:
 
     partition: PartitionConfig = field(default_factory=PartitionConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
+    cleaning: CleaningConfig = field(default_factory=CleaningConfig)
     # The workers cut at most three batches ahead of the description, so few images wait in memory.
     batch_size: int = BuildConfig.batch_size
     spacing_m: float = BuildConfig.spacing_m
@@ -65,7 +67,8 @@ class DatabaseConfig:
     def from_settings(cls, settings) -> DatabaseConfig:
         """The build's part of a ``threedeg.config.Settings``."""
         b = settings.build
-        return cls(partition=settings.partition, refine=settings.registration, batch_size=b.batch_size,
+        return cls(partition=settings.partition, refine=settings.registration, cleaning=settings.cleaning,
+                   batch_size=b.batch_size,
                    spacing_m=b.spacing_m, min_fov_overlap=b.min_fov_overlap)
 
 
@@ -329,8 +332,13 @@ class PlaceDatabase:
         poses = np.ascontiguousarray(trajectory.poses[keep], dtype=np.float64)
         _check_build_size(model, poses[:, :3, 3])
         _check_places_in_map(pts, poses[:, :3, 3], config.partition.radius_m)
+        t_clean = time.perf_counter()
+        n_input = len(pts)
+        cleaned = clean_map(pts, trajectory.poses, config.cleaning)
+        pts = cleaned.points
+        t_clean = time.perf_counter() - t_clean
         map_ds = registration_points(pts, config.refine.map_voxel_m)
-        partitioner = MapPartitioner(pts, lidar, config.partition)
+        partitioner = MapPartitioner(pts, lidar, config.partition, cleaned.spacing_m or None)
 
         qs, ws, cls_probs, heights = [], [], [], []
         n, batch = len(poses), max(1, config.batch_size)
@@ -360,8 +368,9 @@ class PlaceDatabase:
         folder = model_folder(model)
         meta = {
             "places": len(poses),
-            "map_points_input": len(pts),
-            "build_seconds": {"describe": round(t_describe - t_start, 3),
+            "map_points_input": n_input,
+            "haze_points_left_out": cleaned.left_out,
+            "build_seconds": {"clean": round(t_clean, 3), "describe": round(t_describe - t_start, 3),
                               "total": round(time.perf_counter() - t_start, 3)},
             "trajectory_has_orientation": bool(trajectory.has_orientation),
         }

@@ -230,6 +230,12 @@ class CellIndex:
             within &= d2 >= inner * inner
         return d, np.flatnonzero(within)
 
+    def around(self, centre: np.ndarray, outer: float) -> np.ndarray:
+        """(3, M) float32 rows p − centre of the points with ‖p − centre‖ < outer."""
+        run_s, run_e = self.runs(centre, outer)
+        d, keep = self._centred(run_s, run_e, centre, 0.0, outer)
+        return d.take(keep, axis=1)
+
     def ball(self, centre: np.ndarray, inner: float, outer: float) -> np.ndarray:
         """Points with inner ≤ ‖p − centre‖ < outer, (M, 3) float32."""
         run_s, run_e = self.runs(centre, outer, inner)
@@ -240,7 +246,9 @@ class CellIndex:
 class MapPartitioner:
     """Preprocess the map once (thin per level, bucket in cells), then cut submaps at any poses."""
 
-    def __init__(self, map_points: np.ndarray, lidar: LidarModel, config: PartitionConfig = PartitionConfig()):
+    def __init__(self, map_points: np.ndarray, lidar: LidarModel, config: PartitionConfig = PartitionConfig(),
+                 spacing_m: float | None = None):
+        """``spacing_m``: the map's point spacing when already measured (map_point_spacing), else measured here."""
         self.config = config
         self.lidar = lidar
         pts = np.asarray(map_points, dtype=np.float32)[:, :3]
@@ -277,10 +285,10 @@ class MapPartitioner:
         chains.sort(key=len, reverse=True)
         with ThreadPoolExecutor(2) as ex:
             jobs = [ex.submit(thin_chain, chains[0])]
-            spacing = ex.submit(map_point_spacing, pts)
+            spacing = ex.submit(map_point_spacing, pts) if not spacing_m else None
             jobs += [ex.submit(thin_chain, chain) for chain in chains[1:]]
             by_level = {i: c for chain, job in zip(chains, jobs) for i, c in zip(chain, job.result())}
-            native = spacing.result()
+            native = spacing.result() if spacing is not None else float(spacing_m)
         # A level is never denser than the map itself: the gap filling below needs the real spacing.
         self.levels = [(inner, outer, max(voxel, native), by_level[i])
                        for i, (inner, outer, voxel) in enumerate(shells)]
