@@ -32,7 +32,7 @@ class CleaningConfig:
     bin_deg: float = 4.0  # direction bins of that test: wider than the map's spacing seen from the pose
     behind_m: float = 0.3  # the map must go on at least this far behind the point
     behind_share: float = 0.5  # ... for this share of the map points in its direction
-    pose_spacing_m: float = 2.0  # the trajectory thinned to this before it serves as the points' poses
+    pose_spacing_m: float = 3.0  # the trajectory thinned to this before it serves as the points' poses
     crop_voxel_m: float = 0.1  # denser maps are thinned to this for the direction test
 
 
@@ -62,11 +62,12 @@ def haze_mask(points: np.ndarray, poses: np.ndarray, spacing_m: float | None = N
 def _haze(points, poses, spacing_m, config) -> tuple[np.ndarray, float]:
     import small_gicp
 
-    pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64)[:, :3])
+    # float32 throughout (the maps' own precision): float64 copies of a 10⁷-point map would double the peak.
+    pts = np.ascontiguousarray(np.asarray(points, dtype=np.float32)[:, :3])
     out = np.zeros(len(pts), dtype=bool)
     if len(pts) < max(config.neighbours, 8) + 1:
         return out, 0.0
-    tree = small_gicp.KdTree(small_gicp.PointCloud(pts), 2)  # built once: the spacing and the neighbourhoods
+    tree = small_gicp.KdTree(small_gicp.PointCloud(pts.astype(np.float64)), 2)  # the spacing and the neighbourhoods
     if spacing_m is None:
         spacing_m = _spacing(tree, pts)
     if len(poses) == 0 or spacing_m <= 0:
@@ -82,7 +83,7 @@ def _haze(points, poses, spacing_m, config) -> tuple[np.ndarray, float]:
 def _spacing(tree, pts: np.ndarray, sample: int = 2000, seed: int = 0) -> float:
     """partition.map_point_spacing's measure (the same probes, the same exact distances) from this tree."""
     rng = np.random.default_rng(seed)
-    probe = pts[rng.choice(len(pts), min(sample, len(pts)), replace=False)]
+    probe = pts[rng.choice(len(pts), min(sample, len(pts)), replace=False)].astype(np.float64)
     _, sq = tree.batch_knn_search(probe, 5, 2)
     return float(np.median(np.sqrt(np.asarray(sq)[:, 4])))
 
@@ -93,8 +94,8 @@ def _on_surface(tree, pts: np.ndarray, idx: np.ndarray, spacing_m: float, config
     k_nb = max(int(config.neighbours), 8)
     flat = np.empty(len(idx), dtype=bool)
     for a in range(0, len(idx), chunk):  # chunks: the neighbourhoods of 10⁷ points would be gigabytes at once
-        k, sq = tree.batch_knn_search(pts[idx[a:a + chunk]], k_nb, 2)
-        nb = pts[np.asarray(k)]
+        k, sq = tree.batch_knn_search(pts[idx[a:a + chunk]].astype(np.float64), k_nb, 2)
+        nb = pts[np.asarray(k)].astype(np.float64)
         nb -= nb.mean(axis=1, keepdims=True)
         ev = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", nb, nb))  # ascending; the 1/k does not change a ratio
         sparse = np.sqrt(np.asarray(sq)[:, 7]) > config.max_gap * spacing_m
@@ -111,12 +112,13 @@ def _seen_through(pts: np.ndarray, poses: np.ndarray, spacing_m: float, config: 
 
     centres = np.asarray(poses, dtype=np.float64)[:, :3, 3]
     centres = np.ascontiguousarray(centres[thin_by_distance(centres, config.pose_spacing_m)])
-    near, _ = small_gicp.KdTree(small_gicp.PointCloud(centres), 2).batch_nearest_neighbor_search(pts, 2)
-    near = np.asarray(near, dtype=np.int64)
+    centre_tree = small_gicp.KdTree(small_gicp.PointCloud(centres), 2)
+    chunk = 1 << 20  # float64 queries a chunk at a time
+    near = np.concatenate([np.asarray(centre_tree.batch_nearest_neighbor_search(
+        pts[a:a + chunk].astype(np.float64), 2)[0], dtype=np.int32) for a in range(0, len(pts), chunk)])
     # The shares need only an even density: maps denser than the thinning are thinned for the crops.
     thin = max(spacing_m, config.crop_voxel_m)
-    crops = pts.astype(np.float32)
-    crops = CellIndex(voxel_downsample(crops, thin) if thin > spacing_m else crops, config.reach_m / 4)
+    crops = CellIndex(voxel_downsample(pts, thin) if thin > spacing_m else pts, config.reach_m / 4)
     n_az, n_el = int(np.ceil(360.0 / config.bin_deg)), int(np.ceil(180.0 / config.bin_deg))
     step = np.radians(config.bin_deg)
 
@@ -142,7 +144,7 @@ def _seen_through(pts: np.ndarray, poses: np.ndarray, spacing_m: float, config: 
                            minlength=n_bins * n_r).reshape(n_bins, n_r)
         # beyond[k, j]: points of bin k at range step j or farther.
         beyond = np.cumsum(hist[:, ::-1], axis=1, dtype=np.int32)[:, ::-1]
-        p = (pts[mine] - centres[b]).astype(np.float32)
+        p = pts[mine] - centres[b].astype(np.float32)
         x, y, z = p[:, 0], p[:, 1], p[:, 2]
         r = np.sqrt(x * x + y * y + z * z)
         k = bins(x, y, z, r)
