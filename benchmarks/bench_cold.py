@@ -7,8 +7,9 @@
    and the same steps timed in-process in a fresh interpreter: imports, ``PlaceDatabase.load``, the
    ``Relocalizer`` (the map prepared for registration), the first ``locate``.
 
-Any map works; the issue's figure is for a 2.8 km mine at ~5 M points (``threedeg simulate mine --map-style
-voxel-centroid --map-voxel 0.05``). Prints one JSON object.
+Any map works. The issue's figure is for a 2.8 km mine layout at ~5 M points; the scale analog here is
+``threedeg simulate mine-large`` (2.3 km of drifts, 3.75 km of route, 3108 places, 8.9 M points; the ``mine``
+preset is 0.5 km). Prints one JSON object.
 """
 
 from __future__ import annotations

@@ -149,10 +149,10 @@ class PreparedMap:
             self.cloud = small_gicp.PointCloud(pts)
         else:
             self.cloud = small_gicp.voxelgrid_sampling(pts, config.map_voxel_m, config.num_threads)
-        self.tree = small_gicp.KdTree(self.cloud, config.num_threads)
-        # Once per process and per point independent: every core helps the cold start, unlike a query's stages.
-        small_gicp.estimate_normals_covariances(self.cloud, self.tree, config.covariance_neighbors,
-                                                max(config.num_threads, os.cpu_count() or 1))
+        # Once per process: every core helps the cold start, unlike a query's stages (the tree answers the same).
+        cores = max(config.num_threads, os.cpu_count() or 1)
+        self.tree = small_gicp.KdTree(self.cloud, cores)
+        small_gicp.estimate_normals_covariances(self.cloud, self.tree, config.covariance_neighbors, cores)
         self._points = np.ascontiguousarray(self.cloud.points()[:, :3])
         self._normals = np.ascontiguousarray(self.cloud.normals()[:, :3])
         self._voxelmaps: dict[float, small_gicp.GaussianVoxelMap] = {}
