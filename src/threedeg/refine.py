@@ -57,6 +57,9 @@ class RefineConfig:
     ))
     vgicp_resolutions_m: tuple[float, ...] = (1.0, 1.5, 2.0)  # voxel maps prepared once
     min_stage_inliers: float = 0.6  # after a stage, fewer of the scan's points with a correspondence: give up
+    coarse_must_help: bool = True  # the coarse stage's pose only where it does not fit clearly worse than the seed
+    coarse_check_points: int = 300  # ... on this many of the scan's points
+    coarse_check_margin: float = 0.0  # ... by more than this share of them
     num_threads: int = 1  # a query's registrations are small: OpenMP barriers cost more than they give
     probe_points: int = 300  # scan points of the early fitness test before the fine stage
 
@@ -513,7 +516,15 @@ def refine(prepared: PreparedMap, scan: PreparedScan, T0: np.ndarray, descriptor
                                    registration_type=stage.registration_type.upper(),
                                    max_correspondence_distance=dist, num_threads=config.num_threads,
                                    max_iterations=stage.max_iterations)
-        T = np.asarray(res.T_target_source)
+        T_before, T = T, np.asarray(res.T_target_source)
+        if config.coarse_must_help and not stage.max_correspondence_m:
+            # A seed already on the surfaces can be pulled off them by the wide correspondences (a drifted map,
+            # deformed across the scan's reach): the coarse stage's pose is dropped when it fits clearly worse.
+            before, after = probe_fitnesses(prepared, scan.probe(config.coarse_check_points), np.stack([T_before, T]),
+                                            verification)
+            if after < before - config.coarse_check_margin:
+                T = T_before
+                continue
         if res.num_inliers < config.min_stage_inliers * source.size():
             converged = False
             break
