@@ -114,4 +114,7 @@ def test_cleaning_settings_are_checked():
 
     with pytest.raises(InputError):
         Settings.from_dict({"cleaning": {"hase": True}})
+    for bad in ({"bin_deg": 0}, {"neighbours": 3}, {"behind_share": 1.5}, {"behind_m": 20.0}):
+        with pytest.raises(InputError, match="out of range"):
+            Settings.from_dict({"cleaning": bad})
     assert Settings.from_dict({"cleaning": {"haze": False}}).cleaning == CleaningConfig(haze=False)

@@ -35,6 +35,16 @@ class CleaningConfig:
     pose_spacing_m: float = 3.0  # the trajectory thinned to this before it serves as the points' poses
     crop_voxel_m: float = 0.1  # denser maps are thinned to this for the direction test
 
+    def __post_init__(self):
+        bad = [name for name, ok in (
+            ("neighbours", self.neighbours >= 8), ("max_sphericity", 0 < self.max_sphericity <= 1),
+            ("max_gap", self.max_gap > 0), ("reach_m", 0 < self.reach_m <= 100), ("bin_deg", 0 < self.bin_deg <= 90),
+            ("behind_m", 0 < self.behind_m < self.reach_m), ("behind_share", 0 < self.behind_share <= 1),
+            ("pose_spacing_m", self.pose_spacing_m >= 0), ("crop_voxel_m", self.crop_voxel_m >= 0)) if not ok]
+        if bad:
+            raise ValueError(f"{', '.join(bad)} out of range (neighbours ≥ 8, max_sphericity and "
+                             "behind_share in (0, 1], bin_deg in (0, 90], 0 < behind_m < reach_m ≤ 100)")
+
 
 @dataclass(frozen=True)
 class CleanedMap:
