@@ -21,6 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from threedeg.geometry import thin_by_distance
+from threedeg.partition import CellIndex, map_point_spacing, voxel_downsample
+
 
 @dataclass(frozen=True)
 class CleaningConfig:
@@ -50,7 +53,7 @@ class CleaningConfig:
 class CleanedMap:
     points: np.ndarray  # (M, 3) float32: the map without its haze
     left_out: int  # haze points left out
-    spacing_m: float  # the map's point spacing (partition.map_point_spacing's measure), found on the way
+    spacing_m: float  # the input map's point spacing (partition.map_point_spacing), measured on the way
 
 
 def clean_map(points: np.ndarray, poses: np.ndarray, config: CleaningConfig = CleaningConfig()) -> CleanedMap:
@@ -75,11 +78,11 @@ def _haze(points, poses, spacing_m, config) -> tuple[np.ndarray, float]:
     # float32 throughout (the maps' own precision): float64 copies of a 10⁷-point map would double the peak.
     pts = np.ascontiguousarray(np.asarray(points, dtype=np.float32)[:, :3])
     out = np.zeros(len(pts), dtype=bool)
-    if len(pts) < max(config.neighbours, 8) + 1:
+    if len(pts) <= config.neighbours:
         return out, 0.0
     tree = small_gicp.KdTree(small_gicp.PointCloud(pts.astype(np.float64)), 2)  # the spacing and the neighbourhoods
     if spacing_m is None:
-        spacing_m = _spacing(tree, pts)
+        spacing_m = map_point_spacing(pts, tree=tree)
     if len(poses) == 0 or spacing_m <= 0:
         return out, spacing_m
     # The direction test first: its cost is one crop per pose whatever it tests, and it leaves few points (those
@@ -90,21 +93,12 @@ def _haze(points, poses, spacing_m, config) -> tuple[np.ndarray, float]:
     return out, spacing_m
 
 
-def _spacing(tree, pts: np.ndarray, sample: int = 2000, seed: int = 0) -> float:
-    """partition.map_point_spacing's measure (the same probes, the same exact distances) from this tree."""
-    rng = np.random.default_rng(seed)
-    probe = pts[rng.choice(len(pts), min(sample, len(pts)), replace=False)].astype(np.float64)
-    _, sq = tree.batch_knn_search(probe, 5, 2)
-    return float(np.median(np.sqrt(np.asarray(sq)[:, 4])))
-
-
 def _on_surface(tree, pts: np.ndarray, idx: np.ndarray, spacing_m: float, config: CleaningConfig,
                 chunk: int = 131072) -> np.ndarray:
     """For the points ``idx``: does a surface (flat, dense) hold each?"""
-    k_nb = max(int(config.neighbours), 8)
     flat = np.empty(len(idx), dtype=bool)
     for a in range(0, len(idx), chunk):  # chunks: the neighbourhoods of 10⁷ points would be gigabytes at once
-        k, sq = tree.batch_knn_search(pts[idx[a:a + chunk]].astype(np.float64), k_nb, 2)
+        k, sq = tree.batch_knn_search(pts[idx[a:a + chunk]].astype(np.float64), config.neighbours, 2)
         nb = pts[np.asarray(k)].astype(np.float64)
         nb -= nb.mean(axis=1, keepdims=True)
         ev = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", nb, nb))  # ascending; the 1/k does not change a ratio
@@ -116,9 +110,6 @@ def _on_surface(tree, pts: np.ndarray, idx: np.ndarray, spacing_m: float, config
 def _seen_through(pts: np.ndarray, poses: np.ndarray, spacing_m: float, config: CleaningConfig) -> np.ndarray:
     """(N,) bool: seen from its nearest pose, do most map points in each point's direction lie well behind it?"""
     import small_gicp
-
-    from threedeg.geometry import thin_by_distance
-    from threedeg.partition import CellIndex, voxel_downsample
 
     centres = np.asarray(poses, dtype=np.float64)[:, :3, 3]
     centres = np.ascontiguousarray(centres[thin_by_distance(centres, config.pose_spacing_m)])

@@ -117,13 +117,17 @@ def _nested(coarse_m: float, fine_m: float) -> bool:
     return k >= 0 and float(c) == float(f) * 2.0 ** k
 
 
-def map_point_spacing(points: np.ndarray, sample: int = 2000, seed: int = 0) -> float:
+def map_point_spacing(points: np.ndarray, sample: int = 2000, seed: int = 0, tree=None) -> float:
     """Typical distance between neighbouring map points on a surface: the median distance to the 4th
-    nearest neighbour (on a square grid of spacing a, the four nearest lie at a)."""
+    nearest neighbour (on a square grid of spacing a, the four nearest lie at a). ``tree``: a small_gicp KdTree
+    already built over these points, asked instead of building one (the same exact distances)."""
     if len(points) < 8:
         return 0.0
     rng = np.random.default_rng(seed)
     probe = points[rng.choice(len(points), min(sample, len(points)), replace=False)]
+    if tree is not None:
+        _, sq = tree.batch_knn_search(np.asarray(probe, dtype=np.float64), 5, 2)
+        return float(np.median(np.sqrt(np.asarray(sq)[:, 4])))
     from scipy.spatial import cKDTree  # build only: scipy.spatial is a third of a second of a cold locate
 
     # An unbalanced, uncompacted tree with 64-point leaves builds 3.3x faster (82 vs 276 ms for 785k points;
