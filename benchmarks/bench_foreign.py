@@ -59,6 +59,7 @@ class ForeignWorld:
     queries: int = 60
     note: str = ""
     extra: dict = field(default_factory=dict)
+    survey: bool = False  # the geometry is first sampled as a survey scan (a .pcd), which then is the world
 
 
 # Seeds 31–48 are used nowhere else (training, validation and other benchmarks use 0–9 and 101).
@@ -80,18 +81,26 @@ WORLDS: list[ForeignWorld] = [
                  note="room and pillar: aliasing; places 5 m apart"),
     ForeignWorld("cave-slam-os1", "tiles/subt-cave/type_b", {"name": "slam", "unmapped_per_100m": 1.0},
                  lidar="os1-128", query_offset_m=2.0, spacing_m=2.0, seed=36, scale=0.311, up_axis="y"),
-    ForeignWorld("blind-jinchuan-os1-128", "mines/jinchuan/2025-04-21-11-04-46.pcd", {"name": "scanned"},
+    ForeignWorld("jinchuan-os1-128", "mines/jinchuan/2025-04-21-11-04-46.pcd", {"name": "scanned"},
                  lidar="os1-128", query_offset_m=3.0, seed=41,
-                 note="the real scanned map itself; queries rendered from its splats"),
-    ForeignWorld("blind-jinchuan-vlp16", "mines/jinchuan/2025-04-21-11-04-46.pcd", {"name": "scanned"},
+                 note="the real scanned map itself; queries rendered from its splats (blind until 21 Dec)"),
+    ForeignWorld("jinchuan-vlp16", "mines/jinchuan/2025-04-21-11-04-46.pcd", {"name": "scanned"},
                  query_offset_m=3.0, seed=42),
     ForeignWorld("blind-mine-slam", "mine", {"name": "slam", "ghosts_per_100m": 2.0, "unmapped_per_100m": 1.0},
                  query_offset_m=5.0, spacing_m=2.0, seed=47),
     ForeignWorld("blind-tunnel-slam-aerial", "tunnel", {"name": "slam", "voxel_m": 0.1}, lidar="os0-64",
                  platform="aerial", query_offset_m=3.0, spacing_m=3.0, seed=48),
+    # Made when the Jinchuan worlds were opened for study: scanned point maps whose queries come from their
+    # splats, as Jinchuan's do, of geometry no training used.
+    ForeignWorld("blind-survey-winding-os1-128", "winding", {"name": "scanned"}, lidar="os1-128",
+                 query_offset_m=3.0, seed=49, survey=True,
+                 note="the winding preset sampled as a survey scan; queries rendered from its splats"),
+    ForeignWorld("blind-survey-tunnel-vlp16", "tunnel", {"name": "scanned"}, query_offset_m=3.0, seed=50,
+                 survey=True),
 ]
 # Never trained or tuned on; their failures are not to be studied (scores only).
-BLIND_WORLDS = ("blind-jinchuan-os1-128", "blind-jinchuan-vlp16", "blind-mine-slam", "blind-tunnel-slam-aerial")
+BLIND_WORLDS = ("blind-mine-slam", "blind-tunnel-slam-aerial", "blind-survey-winding-os1-128",
+                "blind-survey-tunnel-vlp16")
 OFF_BINS_M = (0.0, 1.0, 2.0, 3.0, 5.0, np.inf)
 
 
@@ -162,6 +171,8 @@ def prepare(w: ForeignWorld, work: Path, data: Path, queries: int, log) -> tuple
             return f"missing data: {source}"
     folder.mkdir(parents=True, exist_ok=True)
     stamp.unlink(missing_ok=True)
+    if w.survey:
+        source = survey_scan(source, w, folder / "survey.pcd")
     style = resolve_map_style(w.style["name"], **{k: v for k, v in w.style.items() if k != "name"})
     log(f"{w.name}: simulating ({w.geometry}, {style.name}, {w.lidar}, {w.platform})")
     t0 = time.perf_counter()
@@ -176,6 +187,17 @@ def prepare(w: ForeignWorld, work: Path, data: Path, queries: int, log) -> tuple
     stamp.write_text(json.dumps(recipe))
     engine_stamp.write_text(engine)
     return seq, db, sim_s, build_s
+
+
+def survey_scan(source: str | Path, w: ForeignWorld, out: Path) -> Path:
+    """The world's surface as a survey scanner leaves it, written as a point map (the world of a ``survey`` world)."""
+    from threedeg.io.pointcloud import write_points
+    from threedeg.sim.map_styles import SURVEY_SPACING_M, surface_scan
+    from threedeg.sim.worlds import load_world
+
+    world = load_world(source, seed=w.seed, scale=w.scale, up_axis=w.up_axis)
+    write_points(out, surface_scan(world.mesh, np.random.default_rng([w.seed, 21]), SURVEY_SPACING_M))
+    return out
 
 
 def _build_db(w: ForeignWorld, seq: Path, db: Path, log) -> float | str:

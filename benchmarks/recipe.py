@@ -68,6 +68,7 @@ VAL_WORLDS: list[tuple[str, str, int]] = [
 # so it stopped being blind then). benchmarks/bench_learning.py scores them apart, not pooled with VAL_WORLDS.
 # Jinchuan is a scanned point map (a surface splatted from its points); an earlier experiment tried it as classifier
 # data and left it out (the comment below CLASSIFIER_WORLDS).
+# Its foreign-map worlds (benchmarks/bench_foreign.py) were opened for study on 21 Dec; no training uses it.
 BLIND_WORLDS: list[tuple[str, str, int]] = [
     ("blind-jinchuan-0", "mines/jinchuan/2025-04-21-11-04-46.pcd", 0),
 ]

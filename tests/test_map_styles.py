@@ -187,3 +187,32 @@ def test_bad_map_style_options_are_one_line_errors():
         resolve_map_style("default", ghosts_per_100m=2.0)
     with pytest.raises(InputError):
         resolve_map_style("slam", blur=1.5)
+
+
+def test_rays_at_a_scanned_map_end_on_its_points_surface_not_on_tilted_splats():
+    """A noisy scanned floor (z = 0, 3 cm noise, 12 cm apart): a splat is tilted as its ten neighbours' noise has it
+    and 40 cm wide, so hits on the splats alone scatter off the floor; moved onto the local plane of the points
+    they stay within the plane fit's error (σ/√10 ≈ 1 cm; 90 % within 2.5 cm, against 8 cm on the splats)."""
+    from threedeg.sim.mesh_world import splat_points
+    from threedeg.sim.raycast import Raycaster
+
+    rng = np.random.default_rng(3)
+    g = np.stack(np.meshgrid(np.arange(-6, 6, 0.12), np.arange(-6, 6, 0.12), indexing="ij"), -1).reshape(-1, 2)
+    pts = np.c_[g + rng.uniform(-0.03, 0.03, g.shape), rng.normal(0.0, 0.03, len(g))]
+    mesh = splat_points(pts)
+    d = rng.normal(size=(4000, 3))
+    d[:, 2] = -np.abs(d[:, 2]) - 0.5
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = np.tile([0.0, 0.0, 1.5], (len(d), 1))
+
+    def heights(raycaster):
+        dist, _ = raycaster.cast(o, d)
+        hit = np.isfinite(dist) & (np.linalg.norm((o + d * dist[:, None])[:, :2], axis=1) < 4.0)
+        return np.abs((o + d * dist[:, None])[hit, 2])
+
+    splats = Raycaster(mesh)
+    mesh.metadata["source_points"] = pts.astype(np.float32)
+    surface = Raycaster(mesh)
+    on_splats, on_surface = heights(splats), heights(surface)
+    assert splats.surface is None and surface.surface is not None and len(on_surface) > 3000
+    assert np.quantile(on_surface, 0.9) < 0.025 < 0.06 < np.quantile(on_splats, 0.9)

@@ -11,7 +11,8 @@
                   and yaw, ``--drift`` m per m and ``--drift-deg`` ° per m at most along the mapping route) and
                   motion blur (the part ``--blur`` of each sweep's motion left uncorrected by de-skewing)
   scanned         point-map worlds (.pcd): the map is the scanned points themselves; queries are ray-cast
-                  against the surface splatted from them (mesh_world.splat_points), not cut from the points.
+                  against the surface splatted from them (mesh_world.splat_points), each hit moved onto the
+                  plane of the points around it (raycast.PointSurface), not cut from the points.
                   Mesh worlds: the map is the surface sampled as a survey scan leaves it (about ``--map-voxel``
                   apart, default 8 cm, uneven by patch, 1 cm noise); queries are ray-cast against the mesh
 

@@ -80,6 +80,8 @@ class Raycaster:
                      indices=np.asarray(mesh.faces, dtype=np.int32))
         self.threads = max(1, int(threads))
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        points = mesh.metadata.get("source_points")
+        self.surface = PointSurface(points) if points is not None else None
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distance to the first hit (inf where none) and the hit triangle (-1) for unit directions."""
@@ -99,6 +101,8 @@ class Raycaster:
         res = self._scene.run(o, d, output=1)
         prim = np.asarray(res["primID"], dtype=np.int64)
         dist = np.where(prim >= 0, np.asarray(res["tfar"], dtype=np.float64), np.inf)
+        if self.surface is not None:
+            dist = self.surface.onto(o.astype(np.float64) + self.origin, d.astype(np.float64), dist)
         return dist, prim
 
     def face_albedo(self, seed: int) -> np.ndarray:
@@ -117,6 +121,47 @@ class Raycaster:
         if self._pool is not None:
             self._pool.shutdown()
             self._pool = None
+
+
+class PointSurface:
+    """The surface a scanned point map describes, for rays that hit its splats (mesh_world.splat_points).
+
+    A splat is a flat square about three point spacings wide, tilted as its neighbours' noise has it, so a ray
+    that hits one lands up to a spacing off the surface the points lie on; a real LiDAR's beam ends on the rock
+    itself. Each hit is moved along its ray onto the plane of the map points around it (a moving least-squares
+    step, Alexa et al., "Point set surfaces", IEEE Vis 2001), unless that plane is grazing or far from the hit."""
+
+    neighbours = 10
+    min_cos = 0.2  # a plane seen at grazing incidence leaves the hit where it is
+    max_shift_spacings = 2.0
+
+    def __init__(self, points: np.ndarray):
+        from scipy.spatial import cKDTree
+
+        self.points = np.asarray(points, dtype=np.float64)
+        self.tree = cKDTree(self.points)
+        d, _ = self.tree.query(self.points[:: max(1, len(self.points) // 20000)], k=4)
+        self.spacing = float(np.median(d[:, 1:]))
+
+    def onto(self, origins: np.ndarray, dirs: np.ndarray, dist: np.ndarray) -> np.ndarray:
+        """Hit distances moved onto the points' local plane (misses stay inf)."""
+        out = dist.copy()
+        hit = np.flatnonzero(np.isfinite(dist))
+        if len(hit) == 0 or len(self.points) < self.neighbours:
+            return out
+        o, d = origins[hit], dirs[hit]
+        p = o + d * dist[hit, None]
+        _, idx = self.tree.query(p, k=self.neighbours)
+        nb = self.points[idx]
+        c = nb.mean(axis=1)
+        cov = np.einsum("nki,nkj->nij", nb - c[:, None], nb - c[:, None])
+        n = np.linalg.eigh(cov)[1][:, :, 0]
+        cos = np.einsum("ij,ij->i", d, n)
+        ok = np.abs(cos) >= self.min_cos
+        shift = np.einsum("ij,ij->i", c - p, n) / np.where(ok, cos, 1.0)
+        ok &= np.abs(shift) <= self.max_shift_spacings * self.spacing
+        out[hit[ok]] = dist[hit[ok]] + shift[ok]
+        return out
 
 
 @dataclass
@@ -196,11 +241,13 @@ def scan_rng(seed: int, stream: int, index: int) -> np.random.Generator:
 _WORKER: ScanCaster | None = None
 
 
-def _init_worker(vertices, faces, lidar_dict, noise, albedo_seed, face_albedo=None):
+def _init_worker(vertices, faces, lidar_dict, noise, albedo_seed, face_albedo=None, source_points=None):
     global _WORKER
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     if face_albedo is not None:
         mesh.metadata["face_albedo"] = face_albedo
+    if source_points is not None:
+        mesh.metadata["source_points"] = source_points
     _WORKER = ScanCaster(Raycaster(mesh, threads=1), LidarModel.from_dict(lidar_dict), noise, albedo_seed)
 
 
@@ -237,7 +284,7 @@ class ScanFarm:
             self.pool = ProcessPoolExecutor(
                 int(workers), mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
                 initargs=(np.asarray(mesh.vertices), np.asarray(mesh.faces), lidar.to_dict(), noise,
-                          albedo_seed, mesh.metadata.get("face_albedo")))
+                          albedo_seed, mesh.metadata.get("face_albedo"), mesh.metadata.get("source_points")))
 
     def scans(self, poses: np.ndarray, keys: list[tuple[int, int, int]], noise: NoiseConfig | None = None
               ) -> list[PointCloud]:
