@@ -12,6 +12,8 @@ On disk a database is a folder of plain arrays and JSON; loading runs no code (`
     DB/classes.npy       (N, 3) float32     class probabilities (only with a classifier)
     DB/map_points.npy    (M, 3) float32     the map downsampled for registration
     DB/floor_heights.npy (N,) float32       height of each place above the floor under it (NaN: unknown)
+    DB/map_normals.npy   (M, 3) float64     optional: the unit normals of map_points (PreparedMap's)
+    DB/near_grid_K.npy   uint8 or int64     optional: PreparedMap's near-map grids (their frames in database.json)
     DB/model/            a copy of the model folder the descriptors were made with
 
 The model travels with the database so that queries are always described by the network that made the
@@ -40,7 +42,7 @@ from threedeg.io.trajectory import Trajectory
 from threedeg.lidar import MAX_COLUMNS, MAX_RANGE_M, LidarModel, resolve_lidar
 from threedeg.model.runtime import integer_in, number_in, sha256_file
 from threedeg.partition import MapPartitioner, PartitionConfig
-from threedeg.refine import FitnessCalibration, PreparedMap, RefineConfig
+from threedeg.refine import FitnessCalibration, NearMapGrid, PreparedMap, RefineConfig
 
 FORMAT = "threedeg-place-database"
 FORMAT_VERSION = 2  # 2: the verification calibrated for the map (threedeg.calibrate)
@@ -48,6 +50,8 @@ FORMAT_VERSION = 2  # 2: the verification calibrated for the map (threedeg.calib
 MIN_MAP_POINTS = 1000
 MAX_DATABASE_BYTES = 16e9  # descriptors and poses of every place; beyond, the build would not fit in memory
 _ARRAYS = ("poses", "place_ids", "q", "w", "classes", "map_points", "floor_heights")
+NORMALS_FILE = "map_normals.npy"
+MAX_STORED_GRIDS = 16
 
 
 @dataclass(frozen=True)
@@ -290,6 +294,8 @@ class PlaceDatabase:
         self.config = config
         self.index = PlaceIndex(q)
         self._prepared: PreparedMap | None = None
+        # What the folder stored of the build's prepared map (``_read_prepared``), handed to it when it is made.
+        self.stored_preparation: dict = {}
         # The build's partitioner, kept for the calibration's views (a second one would double the build's
         # peak memory); None for a loaded database, and dropped once calibrated.
         self.partitioner: MapPartitioner | None = None
@@ -301,7 +307,12 @@ class PlaceDatabase:
     def prepared_map(self) -> PreparedMap:
         """The registration target (covariances + k-d tree), built once on first use."""
         if self._prepared is None:
-            self._prepared = PreparedMap(self.map_points, self.config.refine, downsampled=True)
+            kept, cfg = self.stored_preparation, self.config.refine
+            # The normals depend on the neighbourhood they were estimated over: stored ones only for the same.
+            normals = kept.get("normals") if kept.get("covariance_neighbors") == cfg.covariance_neighbors else None
+            self._prepared = PreparedMap(self.map_points, cfg, downsampled=True, normals=normals,
+                                         near_grids=tuple(kept.get("near_grids", ())))
+            self.stored_preparation = {}  # the prepared map holds them now
         return self._prepared
 
     # ----------------------------------------------------------------------------------------- build
@@ -381,7 +392,7 @@ class PlaceDatabase:
         return db
 
     # ------------------------------------------------------------------------------------- save/load
-    def _header(self, files: dict[str, str]) -> dict:
+    def _header(self, files: dict[str, str], prepared: dict | None = None) -> dict:
         return {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -394,8 +405,32 @@ class PlaceDatabase:
             "places": len(self),
             "meta": self.meta,
             "calibration": None if self.calibration is None else self.calibration.to_dict(),
+            **({} if prepared is None else {"prepared": prepared}),
             "files": files,
         }
+
+    def _save_prepared(self, tmp: Path, files: dict[str, str]) -> dict | None:
+        """Write what the prepared map holds that is pure data (normals, near-map grids), so that a process
+        loading the database need not compute it; the covariances cannot be given back to small_gicp."""
+        prepared, kept = self._prepared, self.stored_preparation
+        if prepared is not None:
+            normals, neighbors, grids = prepared.normals, prepared.config.covariance_neighbors, prepared.near_grids()
+        else:  # a loaded database saved again: what it was loaded with
+            normals, neighbors, grids = kept.get("normals"), kept.get("covariance_neighbors"), kept.get("near_grids")
+        if normals is None and not grids:
+            return None
+        if normals is not None:
+            np.save(tmp / NORMALS_FILE, normals, allow_pickle=False)
+            files[NORMALS_FILE] = sha256_file(tmp / NORMALS_FILE)
+        stored = []
+        for k, grid in enumerate(sorted(grids or (), key=lambda g: g.key)[:MAX_STORED_GRIDS]):
+            marks, frame = grid.stored()
+            name = f"near_grid_{k}.npy"
+            np.save(tmp / name, np.ascontiguousarray(marks), allow_pickle=False)
+            files[name] = sha256_file(tmp / name)
+            stored.append({"file": name, **frame})
+        return {"normals": None if normals is None else NORMALS_FILE, "covariance_neighbors": neighbors,
+                "near_grids": stored}
 
     def save(self, path: str | Path) -> Path:
         """Write the database folder atomically (a temp folder renamed into place)."""
@@ -410,8 +445,9 @@ class PlaceDatabase:
                     continue
                 np.save(tmp / f"{name}.npy", np.ascontiguousarray(arr), allow_pickle=False)
                 files[f"{name}.npy"] = sha256_file(tmp / f"{name}.npy")
+            prepared = self._save_prepared(tmp, files)
             shutil.copytree(self.model_dir, tmp / "model")
-            (tmp / "database.json").write_text(json.dumps(self._header(files), indent=2) + "\n")
+            (tmp / "database.json").write_text(json.dumps(self._header(files, prepared), indent=2) + "\n")
         self.model_dir = path / "model"
         return path
 
@@ -461,9 +497,26 @@ class PlaceDatabase:
         # the model (a buggy writer, or a stranger who re-hashed them): every array is checked, vectorised.
         _check_arrays(arrays, header.get("places"), model, path)
         check_fov(db_lidar, model, config.min_fov_overlap)
-        return cls(arrays["poses"], arrays["place_ids"], arrays["q"], arrays["w"], arrays["classes"],
-                   arrays["map_points"], db_lidar, model, model_dir, meta, config, arrays["floor_heights"],
-                   calibration)
+        db = cls(arrays["poses"], arrays["place_ids"], arrays["q"], arrays["w"], arrays["classes"],
+                 arrays["map_points"], db_lidar, model, model_dir, meta, config, arrays["floor_heights"],
+                 calibration)
+        db.stored_preparation = _read_prepared(path, header.get("prepared"), files, arrays["map_points"])
+        return db
+
+
+def _read_npy(fpath: Path, sha256: str) -> np.ndarray:
+    """One array file, its checksum checked, read without running code."""
+    if not fpath.is_file():
+        raise InputError(f"{fpath}: missing")
+    if sha256_file(fpath) != sha256:
+        raise InputError(f"{fpath}: checksum does not match database.json (file changed or damaged)")
+    try:
+        arr = np.load(fpath, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise InputError(f"{fpath}: not a plain .npy array ({exc or 'empty file'})") from None
+    if not isinstance(arr, np.ndarray):  # np.load opens an .npz archive as well
+        raise InputError(f"{fpath}: not a plain .npy array (an .npz archive)")
+    return arr
 
 
 def _read_arrays(path: Path, files: dict) -> dict:
@@ -471,24 +524,86 @@ def _read_arrays(path: Path, files: dict) -> dict:
     arrays = {}
     for name in _ARRAYS:
         fname = f"{name}.npy"
-        if fname not in files:
-            arrays[name] = None
-            continue
-        fpath = path / fname
-        if not fpath.is_file():
-            raise InputError(f"{fpath}: missing")
-        if sha256_file(fpath) != files[fname]:
-            raise InputError(f"{fpath}: checksum does not match database.json (file changed or damaged)")
-        try:
-            arrays[name] = np.load(fpath, allow_pickle=False)
-        except (ValueError, OSError, EOFError) as exc:
-            raise InputError(f"{fpath}: not a plain .npy array ({exc or 'empty file'})") from None
-        if not isinstance(arrays[name], np.ndarray):  # np.load opens an .npz archive as well
-            raise InputError(f"{fpath}: not a plain .npy array (an .npz archive)")
+        arrays[name] = _read_npy(path / fname, files[fname]) if fname in files else None
     for name in ("poses", "place_ids", "q", "w", "map_points"):
         if arrays[name] is None:
             raise InputError(f"{path}: {name}.npy is missing from database.json")
     return arrays
+
+
+def _read_prepared(path: Path, value, files: dict, map_points: np.ndarray) -> dict:
+    """What database.json's optional 'prepared' lists of the build's prepared map, read and checked against the
+    map: {"normals", "covariance_neighbors", "near_grids"}. A listed file that is gone is left out (the load
+    computes it, as for a database without them); one that is there must be what save writes."""
+    header_path = path / "database.json"
+    if value is None:
+        return {}
+    try:
+        if not isinstance(value, dict):
+            raise TypeError("'prepared' must be a mapping")
+        out: dict = {}
+        neighbors = value.get("covariance_neighbors")
+        if value.get("normals") is not None and (path / NORMALS_FILE).is_file():
+            if value["normals"] != NORMALS_FILE or NORMALS_FILE not in files:
+                raise ValueError(f"prepared.normals must be {NORMALS_FILE!r}, listed in 'files'")
+            integer_in(neighbors, 1, 1000, "prepared.covariance_neighbors")
+            out["normals"] = _checked_normals(_read_npy(path / NORMALS_FILE, files[NORMALS_FILE]), map_points,
+                                              path / NORMALS_FILE)
+            out["covariance_neighbors"] = neighbors
+        entries = value.get("near_grids", [])
+        if not isinstance(entries, list) or len(entries) > MAX_STORED_GRIDS:
+            raise TypeError(f"prepared.near_grids must be a list of at most {MAX_STORED_GRIDS}")
+        low, high = (map_points.min(axis=0).astype(np.float64), map_points.max(axis=0).astype(np.float64))
+        grids = []
+        for k, entry in enumerate(entries):
+            if not isinstance(entry, dict) or entry.get("file") != f"near_grid_{k}.npy" or entry["file"] not in files:
+                raise ValueError(f"prepared.near_grids[{k}] must name near_grid_{k}.npy, listed in 'files'")
+            fpath = path / entry["file"]
+            if not fpath.is_file():
+                continue
+            frame = _grid_frame(entry, k)
+            marks = _read_npy(fpath, files[entry["file"]])
+            try:
+                grid = NearMapGrid.from_stored(marks, frame, low, high)
+            except ValueError as exc:
+                raise InputError(f"{fpath}: not a near-map grid of this map ({exc})") from None
+            # Every map point lies in a marked cell of any grid of this map: a spot check over the whole map.
+            if not grid.contains(map_points[:: max(1, len(map_points) // 1024)]).all():
+                raise InputError(f"{fpath}: the grid leaves out points of the map")
+            grids.append(grid)
+        out["near_grids"] = grids
+        return out
+    except InputError:
+        raise
+    except (TypeError, ValueError, KeyError) as exc:
+        raise InputError(f"{header_path}: unexpected 'prepared' ({exc})") from None
+
+
+def _grid_frame(entry: dict, k: int) -> dict:
+    """A stored grid's frame from database.json, its types checked (TypeError/ValueError otherwise)."""
+    where = f"prepared.near_grids[{k}]"
+    for name in ("cover", "dense"):
+        if not isinstance(entry.get(name), bool):
+            raise TypeError(f"{where}.{name} must be true or false")
+    number_in(entry.get("radius_m"), 1e-3, MAX_RANGE_M, f"{where}.radius_m")
+    for name in ("lo", "dims"):
+        v = entry.get(name)
+        if not isinstance(v, list) or len(v) != 3 or not all(type(x) is int for x in v):
+            raise TypeError(f"{where}.{name} must be three integers")
+    return {name: entry[name] for name in ("radius_m", "cover", "lo", "dims", "dense")}
+
+
+def _checked_normals(normals: np.ndarray, map_points: np.ndarray, fpath: Path) -> np.ndarray:
+    """InputError unless ``normals`` are (M, 3) float64 unit vectors (or zero: a point with too few neighbours)."""
+    if normals.dtype != np.float64 or normals.shape != map_points.shape:
+        raise InputError(f"{fpath}: {normals.dtype} array of shape {normals.shape}, expected "
+                         f"{map_points.shape} float64 (one normal per map point)")
+    sq = np.einsum("ij,ij->i", normals, normals)
+    ok = np.abs(sq - 1.0) < 1e-6  # NaN fails
+    ok |= sq == 0.0
+    if not ok.all():
+        raise InputError(f"{fpath}: not unit normals")
+    return normals
 
 
 def _database_model(path: Path, mhead, model):

@@ -18,6 +18,7 @@ translation down in every direction).
 from __future__ import annotations
 
 import os
+import threading
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -143,52 +144,100 @@ def refine_paper(map_points: np.ndarray, scan_points: np.ndarray, T0: np.ndarray
 
 class PreparedMap:
     """The map as registration needs it, built once: downsampled points with covariances, a k-d tree and
-    (lazily) a Gaussian voxel map for VGICP."""
+    Gaussian voxel maps for VGICP (built on first use, or by ``prepare_voxelmaps`` ahead of it).
 
-    def __init__(self, points: np.ndarray, config: RefineConfig = RefineConfig(), downsampled: bool = False):
+    ``normals`` and ``near_grids`` are what a database stored of an earlier preparation of the same points
+    (threedeg.database): pure data, so they are taken as they are; a grid for another radius is built when asked.
+    """
+
+    def __init__(self, points: np.ndarray, config: RefineConfig = RefineConfig(), downsampled: bool = False,
+                 normals: np.ndarray | None = None, near_grids: tuple[NearMapGrid, ...] = ()):
         self.config = config
         pts = np.asarray(points, dtype=np.float64)[:, :3]
         if downsampled:
             self.cloud = small_gicp.PointCloud(pts)
+            self._points = np.ascontiguousarray(pts)  # the cloud's own points: no copy read back out of it
         else:
             self.cloud = small_gicp.voxelgrid_sampling(pts, config.map_voxel_m, config.num_threads)
+            self._points = np.ascontiguousarray(self.cloud.points()[:, :3])
+        if normals is not None and np.shape(normals) != self._points.shape:
+            raise ValueError(f"{np.shape(normals)} normals for {len(self._points)} map points")
         # Once per process: every core helps the cold start, unlike a query's stages (the tree answers the same).
         cores = max(config.num_threads, os.cpu_count() or 1)
         self.tree = small_gicp.KdTree(self.cloud, cores)
-        small_gicp.estimate_normals_covariances(self.cloud, self.tree, config.covariance_neighbors, cores)
-        self._points = np.ascontiguousarray(self.cloud.points()[:, :3])
-        self._normals = np.ascontiguousarray(self.cloud.normals()[:, :3])
+        if normals is None:
+            small_gicp.estimate_normals_covariances(self.cloud, self.tree, config.covariance_neighbors, cores)
+            self._normals = np.ascontiguousarray(self.cloud.normals()[:, :3])
+        else:  # the same eigen-decomposition gives both: the covariances alone are what is left to compute
+            small_gicp.estimate_covariances(self.cloud, self.tree, config.covariance_neighbors, cores)
+            self._normals = np.ascontiguousarray(normals, dtype=np.float64)
+        # A map is published in the dict only once built, so a reader in another thread never sees it half-made;
+        # one lock per resolution: the thread that wants one resolution never waits for another's build.
         self._voxelmaps: dict[float, small_gicp.GaussianVoxelMap] = {}
-        self._near_grids: dict[float, NearMapGrid] = {}
+        self._voxel_locks = {float(r): threading.Lock() for r in self._resolutions()}
+        self._near_grids: dict[tuple[float, bool], NearMapGrid] = {g.key: g for g in near_grids}
 
     @property
     def points(self) -> np.ndarray:
         """(M, 3) float64 downsampled map points (what the database stores)."""
         return self._points
 
+    @property
+    def normals(self) -> np.ndarray:
+        """(M, 3) float64 unit normals of the map points."""
+        return self._normals
+
     def __len__(self) -> int:
         return len(self._points)
 
+    def _resolutions(self) -> tuple[float, ...]:
+        return tuple(float(r) for r in (self.config.vgicp_resolutions_m or (self.config.vgicp_voxel_m,)))
+
     def voxelmap(self, resolution_m: float) -> small_gicp.GaussianVoxelMap:
         """The Gaussian voxel map at the prepared resolution nearest ``resolution_m`` (built on first use)."""
-        choices = self.config.vgicp_resolutions_m or (self.config.vgicp_voxel_m,)
-        res = float(min(choices, key=lambda r: abs(r - resolution_m)))
-        if res not in self._voxelmaps:
-            vm = small_gicp.GaussianVoxelMap(res)
-            vm.insert(self.cloud)
-            self._voxelmaps[res] = vm
-        return self._voxelmaps[res]
+        res = min(self._resolutions(), key=lambda r: abs(r - resolution_m))
+        vm = self._voxelmaps.get(res)
+        if vm is None:
+            with self._voxel_locks[res]:
+                vm = self._voxelmaps.get(res)
+                if vm is None:
+                    vm = small_gicp.GaussianVoxelMap(res)
+                    vm.insert(self.cloud)
+                    self._voxelmaps[res] = vm
+        return vm
 
-    def prepare_voxelmaps(self) -> None:
-        for r in self.config.vgicp_resolutions_m:
-            self.voxelmap(r)
+    def prepare_voxelmaps(self, background: bool = False) -> threading.Thread | None:
+        """Build every prepared resolution now, or (``background``) in a thread while the caller goes on: a
+        query that needs a map first builds it itself or waits for that one alone. Coarsest first, as a
+        registration uses them."""
+        order = sorted(self._resolutions(), reverse=True)
+        if not background:
+            for r in order:
+                self.voxelmap(r)
+            return None
+        # Not a daemon: the interpreter's exit waits for an insert under way rather than killing it inside small_gicp.
+        worker = threading.Thread(target=self._build_quietly, args=(order,), name="threedeg-voxelmaps")
+        worker.start()
+        return worker
+
+    def _build_quietly(self, order) -> None:
+        for r in order:
+            try:
+                self.voxelmap(r)
+            except Exception:  # noqa: BLE001 (the query that needs the map builds it, and raises, itself)
+                return
 
     def near_grid(self, radius_m: float, cover: bool = False) -> NearMapGrid:
         """The "near the map" grid for ``radius_m`` (built on first use, then kept); ``cover``: NearMapGrid's."""
-        key = (round(float(radius_m), 6), cover)
-        if key not in self._near_grids:
-            self._near_grids[key] = NearMapGrid(self._points, radius_m, cover)
-        return self._near_grids[key]
+        key = NearMapGrid.key_of(radius_m, cover)
+        grid = self._near_grids.get(key)
+        if grid is None:
+            grid = self._near_grids[key] = NearMapGrid(self._points, radius_m, cover)
+        return grid
+
+    def near_grids(self) -> list[NearMapGrid]:
+        """The grids built or given so far (what a database stores for the next process)."""
+        return list(self._near_grids.values())
 
     def nearest_distances(self, points_map: np.ndarray, upper_bound_m: float = np.inf
                           ) -> tuple[np.ndarray, np.ndarray]:
@@ -242,20 +291,15 @@ class NearMapGrid:
     dense_limit_cells = 1 << 28  # 32 MB of bits
 
     def __init__(self, points: np.ndarray, radius_m: float, cover: bool = False):
-        self.radius_m = float(radius_m)
-        self.cell = self.radius_m if cover else self.radius_m / 2.0
+        self._frame(radius_m, cover)
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        reach = 1 if cover else 2  # cells: centre distance ≤ radius_m = 2 cells
+        reach = self._reach
         r = np.arange(-reach, reach + 1)
         offsets = np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
         if not cover:
             offsets = offsets[np.einsum("ij,ij->i", offsets, offsets) <= reach * reach]
         cells = np.floor(pts / self.cell).astype(np.int64)
-        if len(cells) == 0:
-            self.lo, self.dims = np.full(3, -reach, np.int64), np.ones(3, np.int64)
-        else:
-            self.lo = cells.min(axis=0) - reach
-            self.dims = cells.max(axis=0) + reach + 1 - self.lo
+        self._bounds(cells.min(axis=0) if len(cells) else None, cells.max(axis=0) if len(cells) else None)
         total = int(np.prod(self.dims))
         self.dense = total <= self.dense_limit_cells
         # Flat offsets are valid: the grid's margin (reach cells on every side) keeps every neighbour inside.
@@ -272,6 +316,63 @@ class NearMapGrid:
         else:
             occupied = np.unique(self._flat(cells - self.lo))
             self._keys = np.unique((occupied[:, None] + flat_offsets[None]).reshape(-1))
+
+    def _frame(self, radius_m: float, cover: bool) -> None:
+        self.radius_m, self.cover = float(radius_m), bool(cover)
+        self.cell = self.radius_m if cover else self.radius_m / 2.0
+        self._reach = 1 if cover else 2  # cells: centre distance ≤ radius_m = 2 cells
+
+    def _bounds(self, cell_min: np.ndarray | None, cell_max: np.ndarray | None) -> None:
+        """lo and dims from the cells of the map's lowest and highest points (None: no points)."""
+        reach = self._reach
+        if cell_min is None:
+            self.lo, self.dims = np.full(3, -reach, np.int64), np.ones(3, np.int64)
+        else:
+            self.lo = np.asarray(cell_min, np.int64) - reach
+            self.dims = np.asarray(cell_max, np.int64) + reach + 1 - self.lo
+
+    @staticmethod
+    def key_of(radius_m: float, cover: bool) -> tuple[float, bool]:
+        return round(float(radius_m), 6), bool(cover)
+
+    @property
+    def key(self) -> tuple[float, bool]:
+        return self.key_of(self.radius_m, self.cover)
+
+    def stored(self) -> tuple[np.ndarray, dict]:
+        """(its marks, its frame) as a database stores them: the bits (uint8) or the sorted keys (int64)."""
+        frame = {"radius_m": self.radius_m, "cover": self.cover, "lo": [int(v) for v in self.lo],
+                 "dims": [int(v) for v in self.dims], "dense": bool(self.dense)}
+        return (self._bits if self.dense else self._keys), frame
+
+    @classmethod
+    def from_stored(cls, marks: np.ndarray, frame: dict, low: np.ndarray | None, high: np.ndarray | None
+                    ) -> NearMapGrid:
+        """The grid ``stored`` wrote, for the map whose lowest and highest coordinates are ``low``/``high``
+        (float64, per axis; None: an empty map). ValueError unless the marks fit the frame and the frame is the
+        one this map makes (a grid of another map, or of another cell size, is not taken)."""
+        grid = cls.__new__(cls)
+        grid._frame(frame["radius_m"], frame["cover"])
+        # floor is monotonic: the cell of the lowest coordinate is the lowest cell, as __init__ finds it.
+        grid._bounds(None if low is None else np.floor(np.asarray(low, np.float64) / grid.cell).astype(np.int64),
+                     None if high is None else np.floor(np.asarray(high, np.float64) / grid.cell).astype(np.int64))
+        if list(grid.lo) != list(frame["lo"]) or list(grid.dims) != list(frame["dims"]):
+            raise ValueError(f"its frame (lo {frame['lo']}, dims {frame['dims']}) is not this map's "
+                             f"(lo {list(grid.lo)}, dims {list(grid.dims)})")
+        total = int(np.prod(grid.dims.astype(object)))
+        grid.dense = bool(frame["dense"])
+        marks = np.asarray(marks)
+        if grid.dense:
+            if marks.dtype != np.uint8 or marks.shape != ((total + 7) // 8,):
+                raise ValueError(f"{marks.dtype} array of shape {marks.shape}, the bits of {total} cells are "
+                                 f"({(total + 7) // 8},) uint8")
+            grid._bits = marks
+        else:
+            if marks.dtype != np.int64 or marks.ndim != 1 or (len(marks) and (marks[0] < 0 or marks[-1] >= total)) \
+                    or (np.diff(marks) <= 0).any():
+                raise ValueError(f"not the sorted cell keys (int64, in [0, {total})) of a sparse grid")
+            grid._keys = marks
+        return grid
 
     def _flat(self, k: np.ndarray) -> np.ndarray:
         return (k[:, 0] * self.dims[1] + k[:, 1]) * self.dims[2] + k[:, 2]
