@@ -266,8 +266,8 @@ class Relocalizer:
         # The stored map was thinned with the database's voxel: registration keeps that, the rest is ours.
         self.refine_config = replace(settings.registration, map_voxel_m=db.config.refine.map_voxel_m)
         self.paper_config = PaperRefineConfig(num_threads=self.refine_config.num_threads)
-        self.prepared = db.prepared_map  # built once here, not on the first query
-        self.prepared.prepare_voxelmaps(background=True)  # the first query waits only for the maps it uses
+        # Built once here, not on the first query; its voxel maps on first use (a query needs two of the three).
+        self.prepared = db.prepared_map
         self.prepared.near_grid(self.search.prescore_m)
         self.prepared.near_grid(self.verification.inlier_m, cover=True)  # verify's nearest-point lookups
         self.prepared.near_grid(self.search.prescore_m, cover=True)  # the rival search's exact overlaps

@@ -399,6 +399,7 @@ def cmd_ros2(db: Path, domain_id: int | None = None, points: str = "/points", po
             log(f"ready in {time.monotonic() - t0:.2f} s: {len(database)} places, {dds_topic(topics.points)} on "
                 f"domain {domain}, trigger {trig.config.mode}, poses on {topics.pose}")
             previous = _stop_on_signals(stop)  # from here on Ctrl-C and SIGTERM end it between scans
+            reloc.prepared.prepare_voxelmaps(background=True)  # while it waits for the first scan
             serve(worker, bus, mailbox, stop)
     finally:
         bus.close()
