@@ -6,6 +6,7 @@ import threading
 
 import numpy as np
 import pytest
+import small_gicp
 
 from threedeg.config import Settings
 from threedeg.database import PlaceDatabase
@@ -15,7 +16,8 @@ from threedeg.relocalize import Relocalizer
 
 
 def _prepared_files(db_dir):
-    return sorted(p.name for p in db_dir.glob("*.npy") if p.name == "map_normals.npy" or p.name.startswith("near_grid_"))
+    return sorted(p.name for p in db_dir.glob("*.npy")
+                  if p.name == "map_normals.npy" or p.name.startswith("near_grid_"))
 
 
 def _same_grid(a: NearMapGrid, b: NearMapGrid) -> bool:
@@ -163,7 +165,7 @@ def test_damaged_preparation_is_one_clear_line(tiny_world, tmp_path, damage):
 
 
 def test_voxel_maps_built_in_the_background_are_whole(tiny_world):
-    seq, db_dir = tiny_world
+    _, db_dir = tiny_world
     db = PlaceDatabase.load(db_dir)
     prepared = db.prepared_map
     worker = prepared.prepare_voxelmaps(background=True)
@@ -174,6 +176,6 @@ def test_voxel_maps_built_in_the_background_are_whole(tiny_world):
     for r, size in sizes.items():
         vm = prepared.voxelmap(r)
         assert vm.size() == size
-        fresh = __import__("small_gicp").GaussianVoxelMap(r)
+        fresh = small_gicp.GaussianVoxelMap(r)
         fresh.insert(prepared.cloud)
         assert fresh.size() == size

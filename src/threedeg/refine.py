@@ -224,7 +224,7 @@ class PreparedMap:
         for r in order:
             try:
                 self.voxelmap(r)
-            except Exception:  # noqa: BLE001 (the query that needs the map builds it, and raises, itself)
+            except Exception:  # the query that needs the map builds it, and raises, itself
                 return
 
     def near_grid(self, radius_m: float, cover: bool = False) -> NearMapGrid:
