@@ -45,6 +45,31 @@ def test_share_near_is_contains_of_the_moved_points():
         assert shares[k] == pytest.approx(grid.contains(moved).mean(), abs=1e-12)
 
 
+@pytest.mark.parametrize("dense", [True, False])
+def test_shifted_share_near_is_share_near_of_the_shifted_poses(dense, monkeypatch):
+    """The shifts move whole cells, so each column is exactly the pre-score of the pose moved by that shift."""
+    rng = np.random.default_rng(5)
+    if not dense:
+        monkeypatch.setattr(NearMapGrid, "dense_limit_cells", 0)
+    grid = NearMapGrid(rng.uniform(0, 20, size=(3000, 3)), 1.0)
+    probe = rng.normal(size=(150, 3)) * 4
+    poses = np.tile(np.eye(4), (6, 1, 1))
+    poses[:, :3, 3] = rng.uniform(2, 18, size=(6, 3))
+    for k, yaw in enumerate(np.linspace(0, 3, 6)):
+        c, s = np.cos(yaw), np.sin(yaw)
+        poses[k, :2, :2] = ((c, -s), (s, c))
+    step, reach = 3, 1  # 1.5 m on the 0.5 m cells of a 1 m grid
+    got = grid.share_near_shifted(probe, poses, step, reach)
+    assert got.shape == (6, 9)
+    offsets = np.arange(-reach, reach + 1) * step * grid.cell
+    for j, (dx, dy) in enumerate((dx, dy) for dx in offsets for dy in offsets):
+        moved = poses.copy()
+        moved[:, 0, 3] += dx
+        moved[:, 1, 3] += dy
+        assert np.array_equal(got[:, j], grid.share_near(probe, moved))
+    assert np.array_equal(got[:, 4], grid.share_near(probe, poses))  # the middle shift is the pose itself
+
+
 def test_cached_spectra_give_the_same_correlation():
     rng = np.random.default_rng(5)
     wq = rng.normal(size=(16, 360)).astype(np.float32)

@@ -488,3 +488,29 @@ def test_places_beyond_the_pool_are_searched_when_the_pool_fails(tiny_world):
     n = len(seq.scan_paths)
     assert found[len(db)] >= n - 1, found
     assert found[0] < found[len(db)], found  # the pool alone misses some
+
+
+def test_a_seed_off_across_the_drift_is_moved_back_by_the_shifted_pre_score(tiny_world):
+    """A place's seed lies as far from the scan as the scan from the place. Put 1.5 m across the drift from the
+    scan's true pose, a seed overlaps the map less than there; the shifted pre-score (search.prescore_shift_*,
+    a 1.5 m grid) moves it back to within the grid's half diagonal (1.06 m) of the truth; a tunnel overlaps
+    itself along its axis, so the best shift may also lie along it."""
+    from threedeg.database import PlaceDatabase
+    from threedeg.io import read_points
+    from threedeg.relocalize import Relocalizer
+
+    seq, db_path = tiny_world
+    reloc = Relocalizer(PlaceDatabase.load(db_path))
+    map_xy = seq.map_trajectory.poses[:, :2, 3]
+    back = 0
+    for path, truth in zip(seq.scan_paths, seq.scan_poses.poses):
+        obs = reloc.observe(read_points(path).xyz)
+        probe = prepare_scan(obs.points, reloc.refine_config).probe(reloc.search.prescore_points)
+        k = int(np.argmin(np.linalg.norm(map_xy - truth[:2, 3], axis=1)))
+        along = map_xy[min(k + 1, len(map_xy) - 1)] - map_xy[max(k - 1, 0)]
+        across = np.array([-along[1], along[0]]) / np.linalg.norm(along)
+        seed = truth.copy()
+        seed[:2, 3] += 1.5 * across
+        moved = reloc._shifted_seeds(probe, seed[None])[0]
+        back += bool(np.linalg.norm(moved[:2, 3] - truth[:2, 3]) < 1.1)
+    assert back >= len(seq.scan_paths) - 1, back

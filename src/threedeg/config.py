@@ -33,6 +33,14 @@ class SearchConfig:
     second_yaw_apart_deg: float = 20.0  # …unless it is this close to the yaw or its half turn
     prescore_points: int = 300  # scan points the cheap overlap tests look at
     prescore_m: float = 1.0  # "near the map" radius of the pre-score
+    # A place's seed lies as far from the scan as the scan from the place (a query off the trajectory, places
+    # metres apart), and a seed metres off overlaps less than a wrong place's: each seed is also pre-scored moved
+    # on a horizontal grid of prescore_shift_step_m (a multiple of prescore_m / 2, the grid's cell) out to
+    # prescore_shift_m, and moved where that overlaps more by prescore_shift_gain at least.
+    prescore_shift_m: float = 1.5  # 0: off
+    prescore_shift_step_m: float = 1.5
+    prescore_shift_gain: float = 0.05
+    prescore_shift_points: int = 150  # probe points the shifts are scored on
     min_prescore: float = 0.25  # a seed overlapping less than this is hopeless: stop
     same_seed_m: float = 0.5  # a seed this near an earlier registration's result is skipped
     same_seed_deg: float = 3.0
@@ -69,6 +77,12 @@ class SearchConfig:
     def __post_init__(self):
         if self.refiner not in ("engine", "paper"):
             raise ValueError(f"refiner must be 'engine' or 'paper', not {self.refiner!r}")
+        cells = self.prescore_shift_step_m / (self.prescore_m / 2.0) if self.prescore_m > 0 else 0.0
+        if self.prescore_shift_m < 0 or self.prescore_shift_step_m <= 0 or abs(cells - round(cells)) > 1e-6:
+            raise ValueError("prescore_shift_m must be ≥ 0 and prescore_shift_step_m a positive multiple of "
+                             f"prescore_m / 2 ({self.prescore_m / 2:g} m), not {self.prescore_shift_step_m:g}")
+        if self.prescore_shift_points < 1:
+            raise ValueError(f"prescore_shift_points must be ≥ 1, not {self.prescore_shift_points}")
 
 
 @dataclass(frozen=True)

@@ -380,9 +380,13 @@ class NearMapGrid:
     def _hits(self, xyz) -> np.ndarray:
         """Marked-cell test for points given as three same-shape coordinate arrays (map frame). Axis by
         axis on contiguous arrays: an (N, 3) layout made every step a strided pass, 6× slower."""
+        return self._marked([np.floor(c * (1.0 / self.cell)).astype(np.int64) - self.lo[a]
+                             for a, c in enumerate(xyz)])
+
+    def _marked(self, cells) -> np.ndarray:
+        """The marked-cell test for integer cell coordinates (three same-shape arrays, relative to ``lo``)."""
         flat = inside = None
-        for a, c in enumerate(xyz):
-            k = np.floor(c * (1.0 / self.cell)).astype(np.int64) - self.lo[a]
+        for a, k in enumerate(cells):
             ok = (k >= 0) & (k < self.dims[a])
             inside = ok if inside is None else inside & ok
             flat = k if flat is None else flat * self.dims[a] + k
@@ -409,6 +413,21 @@ class NearMapGrid:
             return np.zeros(len(T))
         moved = T[:, :3, :3] @ np.ascontiguousarray(p.T) + T[:, :3, 3:]  # (H, 3, P): each axis contiguous
         return self._hits([moved[:, 0], moved[:, 1], moved[:, 2]]).mean(axis=1)
+
+    def share_near_shifted(self, points: np.ndarray, poses: np.ndarray, step_cells: int, reach: int) -> np.ndarray:
+        """(H, S) ``share_near`` of each pose moved horizontally by every shift of a square grid, ``step_cells``
+        cells apart and ``reach`` steps each way (S = (2 reach + 1)², row-major from (−, −); the middle one is
+        the pose itself). The points' cells are found once per pose and moved by whole cells, so a shift costs a
+        lookup and not a transform."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        T = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+        offsets = np.arange(-reach, reach + 1) * int(step_cells)
+        if len(p) == 0:
+            return np.zeros((len(T), len(offsets) ** 2))
+        moved = T[:, :3, :3] @ np.ascontiguousarray(p.T) + T[:, :3, 3:]
+        kx, ky, kz = (np.floor(moved[:, a] * (1.0 / self.cell)).astype(np.int64) - self.lo[a] for a in range(3))
+        return np.stack([self._marked([kx + dx, ky + dy, kz]).mean(axis=1) for dx in offsets for dy in offsets],
+                        axis=1)
 
 
 @dataclass

@@ -375,11 +375,32 @@ class Relocalizer:
         ranks, angles = self._seed_angles(yaw, second)
         seeds = db.poses[idx[ranks]] @ yaw_poses(angles)
         seeds[:, 2, 3] += self._height_offsets(obs, idx)[ranks]
+        seeds = self._shifted_seeds(probe, seeds)
         scores = self.prepared.near_grid(cfg.prescore_m).share_near(probe, seeds)
         priority = scores - cfg.descriptor_weight * (dist[ranks] - float(np.min(dist)))
         order = np.lexsort((np.arange(len(ranks)), -np.round(priority, 3)))  # stable: ties by rank
         return yaw, [Hypothesis(int(idx[ranks[h]]), first_rank + int(ranks[h]), float(dist[ranks[h]]), seeds[h],
                                 float(scores[h]), float(priority[h])) for h in order]
+
+    def _shifted_seeds(self, probe: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+        """Each seed moved to the shift of its pre-score grid (search.prescore_shift_*) that overlaps the map
+        best, where that beats the seed's own overlap by prescore_shift_gain."""
+        cfg = self.search
+        grid = self.prepared.near_grid(cfg.prescore_m)
+        step = round(cfg.prescore_shift_step_m / grid.cell)
+        reach = int(cfg.prescore_shift_m // cfg.prescore_shift_step_m) if step > 0 else 0
+        if reach < 1 or len(seeds) == 0:
+            return seeds
+        few = probe[np.linspace(0, len(probe) - 1, min(cfg.prescore_shift_points, len(probe))).astype(int)]
+        scores = grid.share_near_shifted(few, seeds, step, reach)
+        own = scores.shape[1] // 2
+        best = np.argmax(scores, axis=1)
+        best = np.where(scores[np.arange(len(seeds)), best] - scores[:, own] > cfg.prescore_shift_gain, best, own)
+        side = 2 * reach + 1
+        moved = seeds.copy()
+        moved[:, 0, 3] += (best // side - reach) * step * grid.cell
+        moved[:, 1, 3] += (best % side - reach) * step * grid.cell
+        return moved
 
     def widen(self, obs: Observation, scan, probe: np.ndarray) -> list[Hypothesis]:
         """The places after the pool in q (to search.wide_pool), their seeds coarse-ordered (``coarse_order``):

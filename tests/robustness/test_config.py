@@ -46,6 +46,7 @@ def test_a_setting_changes_what_runs(db, scan_path, tmp_path):
     ("- just\n- a list\n", "expected a mapping"),
     ("search: {max_attempts: 3\n", "not valid YAML"),
     ("search:\n  refiner: magic\n", "refiner"),
+    ("search:\n  prescore_shift_step_m: 0.7\n", "prescore_shift_step_m"),  # not a whole number of grid cells
 ])
 def test_a_bad_config_file_is_one_line(db, scan_path, tmp_path, text, named):
     (tmp_path / "bad.yaml").write_text(text)
