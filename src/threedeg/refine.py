@@ -289,6 +289,7 @@ class NearMapGrid:
     """
 
     dense_limit_cells = 1 << 28  # 32 MB of bits
+    unpacked_limit_cells = 1 << 26  # a byte a cell up to 64 MB
 
     def __init__(self, points: np.ndarray, radius_m: float, cover: bool = False):
         self._frame(radius_m, cover)
@@ -391,13 +392,21 @@ class NearMapGrid:
             inside = ok if inside is None else inside & ok
             flat = k if flat is None else flat * self.dims[a] + k
         flat[~inside] = 0
+        return self._lookup(flat) & inside
+
+    def _lookup(self, flat: np.ndarray) -> np.ndarray:
+        """Whether each flat cell index (inside the grid) is marked."""
         if self.dense:
-            hit = ((self._bits[flat >> 3] >> (flat & 7).astype(np.uint8)) & 1).astype(bool)
-        elif len(self._keys):
-            hit = self._keys[np.minimum(np.searchsorted(self._keys, flat), len(self._keys) - 1)] == flat
-        else:
-            hit = np.zeros(flat.shape, dtype=bool)
-        return hit & inside
+            cells = self.__dict__.get("_cells")
+            if cells is None and len(self._bits) * 8 <= self.unpacked_limit_cells:
+                # A byte a cell: one gather a lookup instead of six operations on the bits (a tunnel: ~1 MB).
+                cells = self._cells = np.unpackbits(self._bits, bitorder="little").view(bool)
+            if cells is not None:
+                return np.take(cells, flat)  # np.take: 2.5× the speed of fancy indexing here
+            return ((np.take(self._bits, flat >> 3) >> (flat & 7).astype(np.uint8)) & 1).astype(bool)
+        if len(self._keys):
+            return self._keys[np.minimum(np.searchsorted(self._keys, flat), len(self._keys) - 1)] == flat
+        return np.zeros(flat.shape, dtype=bool)
 
     def contains(self, points_map: np.ndarray) -> np.ndarray:
         """(N,) bool: the point's cell is marked (it lies near the map)."""
@@ -425,9 +434,26 @@ class NearMapGrid:
         if len(p) == 0:
             return np.zeros((len(T), len(offsets) ** 2))
         moved = T[:, :3, :3] @ np.ascontiguousarray(p.T) + T[:, :3, 3:]
-        kx, ky, kz = (np.floor(moved[:, a] * (1.0 / self.cell)).astype(np.int64) - self.lo[a] for a in range(3))
-        return np.stack([self._marked([kx + dx, ky + dy, kz]).mean(axis=1) for dx in offsets for dy in offsets],
-                        axis=1)
+        # int32 cells where the grid's flat index fits (a dense grid always does): half the memory traffic.
+        itype = np.int32 if int(np.prod(self.dims.astype(object))) + 2 * reach * step_cells * int(
+            self.dims[1] * self.dims[2] + self.dims[2]) < 2 ** 31 else np.int64
+        kx, ky, kz = (np.floor(moved[:, a] * (1.0 / self.cell)).astype(itype) - itype(self.lo[a]) for a in range(3))
+        # What does not depend on the shift once: the height test, and the flat index a shift only adds to.
+        level = (kz >= 0) & (kz < self.dims[2])
+        base = (kx * itype(self.dims[1]) + ky) * itype(self.dims[2]) + kz
+        in_x = [level & (kx >= -dx) & (kx < self.dims[0] - dx) for dx in offsets]
+        in_y = [(ky >= -dy) & (ky < self.dims[1] - dy) for dy in offsets]
+        out = np.empty((len(T), len(offsets) ** 2))
+        total = int(np.prod(self.dims.astype(object)))
+        j = 0
+        for a, dx in enumerate(offsets):
+            for b, dy in enumerate(offsets):
+                inside = in_x[a] & in_y[b]
+                flat = base + itype((dx * self.dims[1] + dy) * self.dims[2])
+                np.clip(flat, 0, total - 1, out=flat)  # cells outside the grid are masked by ``inside``
+                out[:, j] = np.count_nonzero(self._lookup(flat) & inside, axis=1)
+                j += 1
+        return out / len(p)
 
 
 @dataclass
