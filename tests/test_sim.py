@@ -147,6 +147,29 @@ def test_turn_labels_at_a_bend():
     assert labels == ["turn", "straight", "straight"]
 
 
+def test_simulator_and_importer_labels_follow_one_turn_rule():
+    """The same path through the same bend, labelled from the drift graph (simulator) and from the trajectory
+    alone (importer): one rule (threedeg.labels), so the same poses are turns."""
+    from threedeg.io.topology_labels import derive_labels
+    from threedeg.labels import heading_change_deg
+    from threedeg.sim.network import DriftGraph
+
+    nodes = np.array([[-20, 0, 0], [-10, 0, 0], [0, 0, 0], [0, 10, 0], [0, 20, 0]], float)
+    edges = np.array([[0, 1], [1, 2], [2, 3], [3, 4]])
+    ones = np.ones(4)
+    bend = DriftGraph(nodes, edges, 4 * ones, 3 * ones, ones, 0.1 * ones)
+    along = np.arange(0.5, 20.0, 0.5)  # 0.5 m apart: in along x to the corner, then out along y
+    path = np.concatenate([np.c_[-along[::-1], np.zeros(39)], np.c_[np.zeros(39), along]])
+    positions = np.c_[path, np.zeros(len(path))]
+    poses = np.tile(np.eye(4), (len(path), 1, 1))
+    poses[:, :3, 3] = positions
+    from_graph = label_positions(bend, positions)
+    from_path = derive_labels(poses)
+    inner = slice(12, len(path) - 12)  # the importer needs half a window of path either side
+    assert from_graph[inner] == from_path[inner] and "turn" in from_graph[inner] and "straight" in from_graph[inner]
+    assert heading_change_deg([[1, 0], [1, 0], [0, 0]], [[0, 1], [-1, 0], [1, 0]]).tolist() == [90.0, 180.0, 0.0]
+
+
 def test_bends_cut_wide_stay_turns_and_are_open_past_the_corner():
     # A network of turns only, every turn cut wide (a bay outside the corner or a stub past it): the bays are
     # cavities in the surface, none of them is part of the route graph, and the corners are still labelled turn.

@@ -15,22 +15,26 @@ recordings from the map (or give ``--labels``) when junction recall matters.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from threedeg.labels import ASSUMED_HALF_WIDTH_M, LabelRule, is_turn
+
+_RULE = LabelRule()
+
 
 @dataclass(frozen=True)
 class TopologyLabelConfig:
-    # Turn test as the simulator's labels (threedeg.sim.labels: 6 m back and ahead, 35°).
-    turn_deg: float = 35.0
-    window_m: float = 6.0
+    # The turn test and the junction radius are the labels' one rule (threedeg.labels).
+    turn_deg: float = _RULE.turn_angle_deg
+    window_m: float = _RULE.turn_window_m
     radius_m: float = 3.0  # two passes this close (3D) can be in the same junction
     revisit_gap_m: float = 10.0
     branch_deg: float = 35.0
-    # Poses this close to a crossing are labelled junction: about the simulator's half drift width + 3 m.
-    junction_radius_m: float = 4.5
+    # Poses this close to a crossing are labelled junction (the drift's width unknown from a trajectory alone).
+    junction_radius_m: float = ASSUMED_HALF_WIDTH_M + _RULE.junction_margin_m
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -64,9 +68,8 @@ def derive_labels(poses: np.ndarray, config: TopologyLabelConfig = TopologyLabel
     L = config.window_m
     before, len_b = _direction(p, s, s - L, s)
     after, len_a = _direction(p, s, s, s + L)
-    cos_turn = np.einsum("ij,ij->i", before, after)
     moving = (len_b > 0.5 * L) & (len_a > 0.5 * L)
-    turn = moving & (cos_turn < np.cos(np.radians(config.turn_deg)))
+    turn = moving & is_turn(before, after, replace(_RULE, turn_angle_deg=config.turn_deg))
     # Travel direction at each pose (1 m either side) for the junction test.
     tangent, _ = _direction(p, s, s - 1.0, s + 1.0, widen=True)
     junction = np.zeros(n, dtype=bool)

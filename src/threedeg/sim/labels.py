@@ -1,31 +1,16 @@
-"""Place labels from the world's topology: junction, turn or straight.
-
-junction: within (half the widest incident drift + ``junction_margin_m``) of a node of degree ≥ 3 — the
-  scan sees the branch openings there.
-turn: the drift's centre-line, followed ``turn_window_m`` back and ahead through degree-2 nodes from the
-  nearest centre-line point, changes heading by more than ``turn_angle_deg``.
-straight: everything else (dead ends included).
-The thresholds are written to meta.json.
+"""Place labels from the world's topology (the rule: threedeg.labels): the junction test at the graph's nodes of
+degree ≥ 3 with their drifts' real widths, the turn test on the drift's centre-line, followed ``turn_window_m`` back
+and ahead through degree-2 nodes from the nearest centre-line point. The thresholds are written to meta.json.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-
 import numpy as np
 
+from threedeg.labels import LabelRule, is_turn
 from threedeg.sim.network import DriftGraph
 
-
-@dataclass(frozen=True)
-class LabelConfig:
-    junction_margin_m: float = 3.0
-    turn_window_m: float = 6.0
-    turn_angle_deg: float = 35.0
-    min_arm_m: float = 1.5  # a side shorter than this (next to a dead end or junction) cannot make a turn
-
-    def to_dict(self) -> dict:
-        return asdict(self)
+LabelConfig = LabelRule  # the simulator's settings are the rule's thresholds
 
 
 def _walk(graph: DriftGraph, adj, e: int, t: float, toward_v: bool, dist: float) -> tuple[np.ndarray, float]:
@@ -84,9 +69,6 @@ def label_positions(graph: DriftGraph, positions: np.ndarray, config: LabelConfi
             continue
         e = graph.edges[e_idx[i]]
         here = graph.nodes[e[0]] + t_idx[i] * (graph.nodes[e[1]] - graph.nodes[e[0]])
-        d1 = here[:2] - behind[:2]
-        d2 = ahead[:2] - here[:2]
-        ang = abs(np.degrees(np.angle(np.exp(1j * (np.arctan2(d2[1], d2[0]) - np.arctan2(d1[1], d1[0]))))))
-        if ang > config.turn_angle_deg:
+        if is_turn(here[:2] - behind[:2], ahead[:2] - here[:2], config)[0]:
             labels[i] = "turn"
     return labels
