@@ -62,7 +62,7 @@ class ForeignWorld:
     survey: bool = False  # the geometry is first sampled as a survey scan (a .pcd), which then is the world
 
 
-# Seeds 31–48 are used nowhere else (training, validation and other benchmarks use 0–9 and 101).
+# Seeds 31–51 are used nowhere else (training, validation and other benchmarks use 0–9 and 101).
 WORLDS: list[ForeignWorld] = [
     ForeignWorld("tiny-voxel", "tiny-tunnel", {"name": "voxel-centroid", "voxel_m": 0.2}, query_offset_m=2.0,
                  seed=31, queries=40, note="small and fast: a 70 m drift with a branch"),

@@ -301,7 +301,7 @@ class NearMapGrid:
             offsets = offsets[np.einsum("ij,ij->i", offsets, offsets) <= reach * reach]
         cells = np.floor(pts / self.cell).astype(np.int64)
         self._bounds(cells.min(axis=0) if len(cells) else None, cells.max(axis=0) if len(cells) else None)
-        total = int(np.prod(self.dims))
+        total = self.n_cells
         self.dense = total <= self.dense_limit_cells
         # Flat offsets are valid: the grid's margin (reach cells on every side) keeps every neighbour inside.
         flat_offsets = self._flat(offsets)
@@ -332,6 +332,11 @@ class NearMapGrid:
             self.lo = np.asarray(cell_min, np.int64) - reach
             self.dims = np.asarray(cell_max, np.int64) + reach + 1 - self.lo
 
+    @property
+    def n_cells(self) -> int:
+        """Cells of the grid's box (a Python int: no overflow, whatever the box)."""
+        return int(np.prod(self.dims.astype(object)))
+
     @staticmethod
     def key_of(radius_m: float, cover: bool) -> tuple[float, bool]:
         return round(float(radius_m), 6), bool(cover)
@@ -360,7 +365,7 @@ class NearMapGrid:
         if list(grid.lo) != list(frame["lo"]) or list(grid.dims) != list(frame["dims"]):
             raise ValueError(f"its frame (lo {frame['lo']}, dims {frame['dims']}) is not this map's "
                              f"(lo {list(grid.lo)}, dims {list(grid.dims)})")
-        total = int(np.prod(grid.dims.astype(object)))
+        total = grid.n_cells
         grid.dense = bool(frame["dense"])
         marks = np.asarray(marks)
         if grid.dense:
@@ -434,9 +439,10 @@ class NearMapGrid:
         if len(p) == 0:
             return np.zeros((len(T), len(offsets) ** 2))
         moved = T[:, :3, :3] @ np.ascontiguousarray(p.T) + T[:, :3, 3:]
-        # int32 cells where the grid's flat index fits (a dense grid always does): half the memory traffic.
-        itype = np.int32 if int(np.prod(self.dims.astype(object))) + 2 * reach * step_cells * int(
-            self.dims[1] * self.dims[2] + self.dims[2]) < 2 ** 31 else np.int64
+        total = self.n_cells
+        # int32 cells where every shifted flat index fits (a dense grid's always do): half the memory traffic.
+        largest_shift = reach * int(step_cells) * int(self.dims[1] * self.dims[2] + self.dims[2])
+        itype = np.int32 if total + 2 * largest_shift < 2 ** 31 else np.int64
         kx, ky, kz = (np.floor(moved[:, a] * (1.0 / self.cell)).astype(itype) - itype(self.lo[a]) for a in range(3))
         # What does not depend on the shift once: the height test, and the flat index a shift only adds to.
         level = (kz >= 0) & (kz < self.dims[2])
@@ -444,7 +450,6 @@ class NearMapGrid:
         in_x = [level & (kx >= -dx) & (kx < self.dims[0] - dx) for dx in offsets]
         in_y = [(ky >= -dy) & (ky < self.dims[1] - dy) for dy in offsets]
         out = np.empty((len(T), len(offsets) ** 2))
-        total = int(np.prod(self.dims.astype(object)))
         j = 0
         for a, dx in enumerate(offsets):
             for b, dy in enumerate(offsets):

@@ -387,8 +387,8 @@ class Relocalizer:
         best, where that beats the seed's own overlap by prescore_shift_gain."""
         cfg = self.search
         grid = self.prepared.near_grid(cfg.prescore_m)
-        step = round(cfg.prescore_shift_step_m / grid.cell)
-        reach = int(cfg.prescore_shift_m // cfg.prescore_shift_step_m) if step > 0 else 0
+        step = round(cfg.prescore_shift_step_m / grid.cell)  # ≥ 1: SearchConfig checks it is whole cells
+        reach = int(cfg.prescore_shift_m // cfg.prescore_shift_step_m)
         if reach < 1 or len(seeds) == 0:
             return seeds
         few = probe[np.linspace(0, len(probe) - 1, min(cfg.prescore_shift_points, len(probe))).astype(int)]

@@ -24,7 +24,7 @@ import trimesh
 
 from threedeg.errors import InputError
 from threedeg.sim.network import DriftGraph
-from threedeg.sim.raycast import Raycaster
+from threedeg.sim.raycast import Raycaster, neighbourhood_axes
 from threedeg.sim.world import POINT_SUFFIXES, World
 
 
@@ -133,10 +133,7 @@ def splat_points(points: np.ndarray, k: int = 10, scale: float = MeshWorldConfig
             intensity = np.asarray(intensity)[keep]
         tree = cKDTree(pts)
         dist, idx = tree.query(pts, k=k + 1, workers=2)
-    nb = pts[idx[:, 1:]]
-    centred = nb - nb.mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", centred, centred) / k
-    _, vecs = np.linalg.eigh(cov)  # ascending eigenvalues: column 0 is the normal
+    _, vecs = neighbourhood_axes(pts[idx[:, 1:]])
     normal = vecs[:, :, 0]
     t1 = vecs[:, :, 2]
     t2 = np.cross(normal, t1)

@@ -123,6 +123,14 @@ class Raycaster:
             self._pool = None
 
 
+def neighbourhood_axes(neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(centroids (N, 3), principal axes (N, 3, 3)) of N neighbourhoods of K points (N, K, 3): the axes are
+    columns by ascending variance, so column 0 is the normal of the neighbourhood's plane."""
+    centre = neighbours.mean(axis=1)
+    centred = neighbours - centre[:, None]
+    return centre, np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred) / neighbours.shape[1])[1]
+
+
 class PointSurface:
     """The surface a scanned point map describes, for rays that hit its splats (mesh_world.splat_points).
 
@@ -152,10 +160,8 @@ class PointSurface:
         o, d = origins[hit], dirs[hit]
         p = o + d * dist[hit, None]
         _, idx = self.tree.query(p, k=self.neighbours)
-        nb = self.points[idx]
-        c = nb.mean(axis=1)
-        cov = np.einsum("nki,nkj->nij", nb - c[:, None], nb - c[:, None])
-        n = np.linalg.eigh(cov)[1][:, :, 0]
+        c, axes = neighbourhood_axes(self.points[idx])
+        n = axes[:, :, 0]
         cos = np.einsum("ij,ij->i", d, n)
         ok = np.abs(cos) >= self.min_cos
         shift = np.einsum("ij,ij->i", c - p, n) / np.where(ok, cos, 1.0)
