@@ -62,6 +62,7 @@ def start_node(db: Path, domain: int, log_path: Path):
     from threedeg.ros2.robot import Robot
 
     log = open(log_path, "w")
+    robot = Robot(domain)  # on the wire before the node starts, as a robot's driver is
     t0 = time.monotonic()
     proc = subprocess.Popen([sys.executable, "-m", "threedeg.cli", "ros2", "--db", str(db), "--domain-id",
                              str(domain), "--trigger", "request"], stderr=subprocess.PIPE, text=True)
@@ -73,7 +74,6 @@ def start_node(db: Path, domain: int, log_path: Path):
             break
     # Its stderr drained to the log from here on (a full pipe would stop the node).
     threading.Thread(target=lambda: [log.write(line) for line in proc.stderr], daemon=True).start()
-    robot = Robot(domain)
     if ready is None or not robot.wait_for_node(60):
         raise SystemExit(f"the node did not start (see {log_path})")
     return proc, robot, t0, ready, log

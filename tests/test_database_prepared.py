@@ -11,7 +11,8 @@ import small_gicp
 from threedeg.config import Settings
 from threedeg.database import PlaceDatabase
 from threedeg.errors import InputError
-from threedeg.refine import NearMapGrid, PreparedMap
+from threedeg.geometry import pose_error
+from threedeg.refine import NearMapGrid, PreparedMap, prepare_scan, refine
 from threedeg.relocalize import Relocalizer
 
 
@@ -60,7 +61,8 @@ def test_stored_grids_and_normals_equal_fresh_ones(tiny_world):
     prepared = db.prepared_map
     assert prepared.normals is stored["normals"]
     assert all(prepared.near_grid(g.radius_m, g.cover) is g for g in stored["near_grids"])
-    assert np.array_equal(np.asarray(prepared.cloud.covs()), np.asarray(fresh.cloud.covs()))
+    assert not prepared.registration_ready  # its covariances wait for a registration that needs them
+    assert np.array_equal(np.asarray(prepared.prepare_registration().cloud.covs()), np.asarray(fresh.cloud.covs()))
     assert np.array_equal(prepared.points, np.asarray(fresh.cloud.points())[:, :3])
 
 
@@ -179,3 +181,70 @@ def test_voxel_maps_built_in_the_background_are_whole(tiny_world):
         fresh = small_gicp.GaussianVoxelMap(r)
         fresh.insert(prepared.cloud)
         assert fresh.size() == size
+
+
+def _seed(truth, dx=0.8, yaw_deg=4.0):
+    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+    turn = np.eye(4)
+    turn[:2, :2] = [[c, -s], [s, c]]
+    seed = truth @ turn
+    seed[0, 3] += dx
+    return seed
+
+
+def _short_reach(db):
+    from dataclasses import replace
+
+    # Scans cut at 6 m and a short travel: a region then holds a part of the tiny tunnel, as a 40 m scan's does
+    # of a mine's map.
+    return replace(db.config.refine, scan_max_range_m=6.0, region_travel_m=2.0)
+
+
+def test_a_regional_target_registers_as_the_whole_map(tiny_world):
+    seq, db_dir = tiny_world
+    db = PlaceDatabase.load(db_dir)
+    cfg, normals = _short_reach(db), db.stored_preparation["normals"]
+    cold = PreparedMap(db.map_points, cfg, downsampled=True, normals=normals)
+    whole = PreparedMap(db.map_points, cfg, downsampled=True, normals=normals)
+    whole.prepare_registration()
+    for k, truth in enumerate(seq.scan_poses.poses):
+        scan = prepare_scan(seq.scan(k).xyz, cfg)
+        a = refine(cold, scan, _seed(truth), 0.0, cfg)
+        b = refine(whole, scan, _seed(truth), 0.0, cfg)
+        assert np.array_equal(a.pose, b.pose) and a.verification == b.verification
+        dt, dr = pose_error(a.pose, truth)
+        assert dt < 0.2 and dr < 2.0, (dt, dr)  # (6 m of tunnel pins it less than the gates ask: not judged)
+        if k == 0:  # the first from a region of the map, not the whole map's covariances
+            assert not cold.registration_ready and len(cold._regions) == 1
+            assert cold._regions[0].cloud.size() < len(db.map_points) / 2
+
+
+def test_a_pose_that_leaves_its_region_is_registered_against_the_whole_map(tiny_world):
+    from dataclasses import replace
+
+    seq, db_dir = tiny_world
+    db = PlaceDatabase.load(db_dir)
+    cfg = replace(_short_reach(db), region_travel_m=0.0)  # any move of the pose leaves the region
+    cold = PreparedMap(db.map_points, cfg, downsampled=True, normals=db.stored_preparation["normals"])
+    whole = PreparedMap(db.map_points, cfg, downsampled=True)
+    truth = seq.scan_poses.poses[0]
+    scan = prepare_scan(seq.scan(0).xyz, cfg)
+    a, b = refine(cold, scan, _seed(truth), 0.0, cfg), refine(whole, scan, _seed(truth), 0.0, cfg)
+    assert cold.registration_ready
+    assert np.array_equal(a.pose, b.pose) and a.verification == b.verification
+
+
+def test_regions_stop_once_they_would_hold_the_budgeted_share_of_the_map(tiny_world):
+    _, db_dir = tiny_world
+    db = PlaceDatabase.load(db_dir)
+    cfg = _short_reach(db)
+    cold = PreparedMap(db.map_points, cfg, downsampled=True, normals=db.stored_preparation["normals"])
+    reach = 6.0
+    centres = db.poses[:, :3, 3]
+    for c in centres[:: max(1, len(centres) // 40)]:
+        target = cold.target(c, reach)
+        assert target.covers(c, reach)
+        if cold.registration_ready:
+            break
+    assert cold.registration_ready and cold.target(centres[0], reach).centre is None
+    assert cold._region_points <= cfg.region_budget * len(db.map_points)

@@ -22,6 +22,8 @@ database's descriptors; its identity (sha256 of its config.json) is checked on l
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 import shutil
 import time
@@ -31,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import small_gicp
+from numpy.lib import format as npy_format
 
 from threedeg import __version__
 from threedeg.clean import CleaningConfig, clean_map
@@ -505,18 +508,30 @@ class PlaceDatabase:
 
 
 def _read_npy(fpath: Path, sha256: str) -> np.ndarray:
-    """One array file, its checksum checked, read without running code."""
+    """One array file, its checksum checked, read without running code. The file is read once: the checksum and
+    the array come from the same bytes (a large map's descriptors are most of a cold start's reading)."""
     if not fpath.is_file():
         raise InputError(f"{fpath}: missing")
-    if sha256_file(fpath) != sha256:
+    with open(fpath, "rb") as f:
+        data = bytearray(fpath.stat().st_size)
+        if f.readinto(data) != len(data):
+            raise InputError(f"{fpath}: changed while it was read")
+    if hashlib.sha256(data).hexdigest() != sha256:
         raise InputError(f"{fpath}: checksum does not match database.json (file changed or damaged)")
     try:
-        arr = np.load(fpath, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
+        head = io.BytesIO(data[:65536])  # a .npy header is at most 64 KiB (format version 2)
+        version = npy_format.read_magic(head)
+        if version not in ((1, 0), (2, 0)):
+            raise ValueError(f"format version {version}")
+        read_header = npy_format.read_array_header_1_0 if version == (1, 0) else npy_format.read_array_header_2_0
+        shape, fortran, dtype = read_header(head)
+        if dtype.hasobject:
+            raise ValueError("an array of Python objects")
+        count = int(np.prod(shape, dtype=np.int64))
+        arr = np.frombuffer(data, dtype=dtype, count=count, offset=head.tell())
+    except (ValueError, EOFError) as exc:
         raise InputError(f"{fpath}: not a plain .npy array ({exc or 'empty file'})") from None
-    if not isinstance(arr, np.ndarray):  # np.load opens an .npz archive as well
-        raise InputError(f"{fpath}: not a plain .npy array (an .npz archive)")
-    return arr
+    return arr.reshape(shape, order="F" if fortran else "C")
 
 
 def _read_arrays(path: Path, files: dict) -> dict:

@@ -7,6 +7,12 @@ loaded); each query only downsamples its own scan and estimates its covariances.
 is not needed: correspondences are looked up only near the moved scan points, so the far map costs
 nothing (the authors' FRAME code crops because it rebuilds the target for every query).
 
+The one exception is the cold start of a database that stored its normals: the map's covariances (most of a
+large map's preparation) are then made on demand, first for the region a registration can reach
+(``RegistrationTarget``, the same numbers as the whole map's there), and for the whole map once the regions
+would hold half of it, or when asked (``PreparedMap.prepare_registration``; the search asks once its first seed
+fails: it will try many places).
+
 Stages (``RefineConfig.stages``): VGICP on 2 m voxels, VGICP on 1 m, then a short GICP at 0.5 m for
 precision. The first stage's voxel size follows the candidate's descriptor distance (the 3DEG idea of a
 correspondence threshold tied to the descriptor distance: a farther match in descriptor space is expected
@@ -63,6 +69,14 @@ class RefineConfig:
     coarse_check_margin: float = 0.0  # ... by more than this share of them
     num_threads: int = 1  # a query's registrations are small: OpenMP barriers cost more than they give
     probe_points: int = 300  # scan points of the early fitness test before the fine stage
+    # A regional target (cold start) holds the map within the scan's reach of the seed plus this travel of the
+    # pose during registration (farther: registered again against the whole map) ...
+    region_travel_m: float = 6.0
+    # ... plus this rim, where a 2 m voxel (3.5 m across) and the covariances' neighbourhoods (~1.5 m) are cut
+    region_rim_m: float = 4.0
+    # Regions stop, and the whole map is prepared, once they would hold this share of its points in all: a query
+    # that needs more than a few registrations pays for the whole map anyway, and the regions before it are waste.
+    region_budget: float = 0.5
 
     def coarse_threshold(self, descriptor_distance: float) -> float:
         lo, hi = self.coarse_range_m
@@ -142,13 +156,52 @@ def refine_paper(map_points: np.ndarray, scan_points: np.ndarray, T0: np.ndarray
     return np.asarray(res.T_target_source)
 
 
+class RegistrationTarget:
+    """What a registration aligns to: map points with their covariances, their k-d tree and Gaussian voxel maps
+    (built on first use). The whole map, or (``centre`` set) the map within ``radius_m`` of a centre, whose
+    points, covariances and voxels there are those of the whole map."""
+
+    def __init__(self, cloud: small_gicp.PointCloud, tree: small_gicp.KdTree, resolutions: tuple[float, ...],
+                 centre: np.ndarray | None = None, radius_m: float = np.inf):
+        self.cloud, self.tree = cloud, tree
+        self.centre = None if centre is None else np.asarray(centre, dtype=np.float64)
+        self.radius_m = float(radius_m)
+        self._resolutions = resolutions
+        # A map is published in the dict only once built, so a reader in another thread never sees it half-made;
+        # one lock per resolution: the thread that wants one resolution never waits for another's build.
+        self._voxelmaps: dict[float, small_gicp.GaussianVoxelMap] = {}
+        self._voxel_locks = {float(r): threading.Lock() for r in resolutions}
+
+    def covers(self, centre: np.ndarray, reach_m: float) -> bool:
+        """Whether everything within ``reach_m`` of ``centre`` is this target's as it is the whole map's."""
+        return self.centre is None or float(np.linalg.norm(np.asarray(centre) - self.centre)) + reach_m \
+            <= self.radius_m
+
+    def voxelmap(self, resolution_m: float) -> small_gicp.GaussianVoxelMap:
+        """The Gaussian voxel map at the prepared resolution nearest ``resolution_m`` (built on first use)."""
+        res = min(self._resolutions, key=lambda r: abs(r - resolution_m))
+        vm = self._voxelmaps.get(res)
+        if vm is None:
+            with self._voxel_locks[res]:
+                vm = self._voxelmaps.get(res)
+                if vm is None:
+                    vm = small_gicp.GaussianVoxelMap(res)
+                    vm.insert(self.cloud)
+                    self._voxelmaps[res] = vm
+        return vm
+
+
 class PreparedMap:
     """The map as registration needs it, built once: downsampled points with covariances, a k-d tree and
     Gaussian voxel maps for VGICP (built on first use, or by ``prepare_voxelmaps`` ahead of it).
 
     ``normals`` and ``near_grids`` are what a database stored of an earlier preparation of the same points
     (threedeg.database): pure data, so they are taken as they are; a grid for another radius is built when asked.
+    With stored normals the whole map's covariances wait until a registration needs them (``target``).
     """
+
+    # Regional targets kept for the next registrations (a cold start's few seeds, a robot's next scans).
+    REGIONS_KEPT = 8
 
     def __init__(self, points: np.ndarray, config: RefineConfig = RefineConfig(), downsampled: bool = False,
                  normals: np.ndarray | None = None, near_grids: tuple[NearMapGrid, ...] = ()):
@@ -163,18 +216,19 @@ class PreparedMap:
         if normals is not None and np.shape(normals) != self._points.shape:
             raise ValueError(f"{np.shape(normals)} normals for {len(self._points)} map points")
         # Once per process: every core helps the cold start, unlike a query's stages (the tree answers the same).
-        cores = max(config.num_threads, os.cpu_count() or 1)
-        self.tree = small_gicp.KdTree(self.cloud, cores)
-        if normals is None:
-            small_gicp.estimate_normals_covariances(self.cloud, self.tree, config.covariance_neighbors, cores)
+        self._cores = max(config.num_threads, os.cpu_count() or 1)
+        self.tree = small_gicp.KdTree(self.cloud, self._cores)
+        self._target: RegistrationTarget | None = None
+        self._target_lock = threading.Lock()
+        self._regions: list[RegistrationTarget] = []
+        self._region_points = 0  # points of every regional target made so far
+        self.preparing: threading.Thread | None = None  # prepare_voxelmaps' background thread, once started
+        if normals is None:  # one eigen-decomposition gives both
+            small_gicp.estimate_normals_covariances(self.cloud, self.tree, config.covariance_neighbors, self._cores)
             self._normals = np.ascontiguousarray(self.cloud.normals()[:, :3])
-        else:  # the same eigen-decomposition gives both: the covariances alone are what is left to compute
-            small_gicp.estimate_covariances(self.cloud, self.tree, config.covariance_neighbors, cores)
+            self._target = RegistrationTarget(self.cloud, self.tree, self._resolutions())
+        else:
             self._normals = np.ascontiguousarray(normals, dtype=np.float64)
-        # A map is published in the dict only once built, so a reader in another thread never sees it half-made;
-        # one lock per resolution: the thread that wants one resolution never waits for another's build.
-        self._voxelmaps: dict[float, small_gicp.GaussianVoxelMap] = {}
-        self._voxel_locks = {float(r): threading.Lock() for r in self._resolutions()}
         self._near_grids: dict[tuple[float, bool], NearMapGrid] = {g.key: g for g in near_grids}
 
     @property
@@ -193,23 +247,62 @@ class PreparedMap:
     def _resolutions(self) -> tuple[float, ...]:
         return tuple(float(r) for r in (self.config.vgicp_resolutions_m or (self.config.vgicp_voxel_m,)))
 
+    @property
+    def registration_ready(self) -> bool:
+        """Whether the whole map's covariances are made (else registrations use regional targets first)."""
+        return self._target is not None
+
+    def prepare_registration(self) -> RegistrationTarget:
+        """The whole map as a registration target (its covariances made now if they are not yet)."""
+        if self._target is None:
+            with self._target_lock:
+                if self._target is None:
+                    small_gicp.estimate_covariances(self.cloud, self.tree, self.config.covariance_neighbors,
+                                                    self._cores)
+                    self._target = RegistrationTarget(self.cloud, self.tree, self._resolutions())
+                    self._regions = []
+        return self._target
+
+    def target(self, centre: np.ndarray | None = None, reach_m: float = np.inf) -> RegistrationTarget:
+        """A target holding everything within ``reach_m`` of ``centre``: the whole map once its covariances are
+        made; before that a region of it, until the regions would hold ``region_budget`` of the map."""
+        whole = self._target
+        if whole is not None or centre is None or not np.isfinite(reach_m):
+            return whole or self.prepare_registration()
+        centre = np.asarray(centre, dtype=np.float64)
+        with self._target_lock:
+            for k, region in enumerate(self._regions):
+                if region.covers(centre, reach_m):
+                    self._regions.insert(0, self._regions.pop(k))
+                    return region
+        radius = reach_m + self.config.region_travel_m
+        outer = radius + self.config.region_rim_m
+        # One pass over a single coordinate first: the whole map's distances would cost more than the region.
+        near = np.flatnonzero(np.abs(self._points[:, 0] - centre[0]) <= outer)
+        off = self._points[near] - centre
+        inside = near[np.einsum("ij,ij->i", off, off) <= outer * outer]
+        if self._region_points + len(inside) > self.config.region_budget * len(self._points):
+            return self.prepare_registration()
+        # The points in the map's own order: the covariances and voxel sums come out as the whole map's.
+        cloud = small_gicp.PointCloud(self._points[inside])
+        tree = small_gicp.KdTree(cloud, self._cores)
+        small_gicp.estimate_covariances(cloud, tree, self.config.covariance_neighbors, self._cores)
+        region = RegistrationTarget(cloud, tree, self._resolutions(), centre, radius)
+        with self._target_lock:
+            if self._target is not None:
+                return self._target
+            self._region_points += len(inside)
+            self._regions = [region, *self._regions][: self.REGIONS_KEPT]
+        return region
+
     def voxelmap(self, resolution_m: float) -> small_gicp.GaussianVoxelMap:
-        """The Gaussian voxel map at the prepared resolution nearest ``resolution_m`` (built on first use)."""
-        res = min(self._resolutions(), key=lambda r: abs(r - resolution_m))
-        vm = self._voxelmaps.get(res)
-        if vm is None:
-            with self._voxel_locks[res]:
-                vm = self._voxelmaps.get(res)
-                if vm is None:
-                    vm = small_gicp.GaussianVoxelMap(res)
-                    vm.insert(self.cloud)
-                    self._voxelmaps[res] = vm
-        return vm
+        """The whole map's Gaussian voxel map at the prepared resolution nearest ``resolution_m``."""
+        return self.prepare_registration().voxelmap(resolution_m)
 
     def prepare_voxelmaps(self, background: bool = False) -> threading.Thread | None:
-        """Build every prepared resolution now, or (``background``) in a thread while the caller goes on: a
-        query that needs a map first builds it itself or waits for that one alone. Coarsest first, as a
-        registration uses them."""
+        """Make the whole map's covariances and every prepared resolution now, or (``background``) in a thread
+        while the caller goes on: a query that needs a map first builds it itself or waits for that one alone.
+        Coarsest first, as a registration uses them."""
         order = sorted(self._resolutions(), reverse=True)
         if not background:
             for r in order:
@@ -218,6 +311,7 @@ class PreparedMap:
         # Not a daemon: the interpreter's exit waits for an insert under way rather than killing it inside small_gicp.
         worker = threading.Thread(target=self._build_quietly, args=(order,), name="threedeg-voxelmaps")
         worker.start()
+        self.preparing = worker
         return worker
 
     def _build_quietly(self, order) -> None:
@@ -483,6 +577,12 @@ class PreparedScan:
     def __len__(self) -> int:
         return self.cloud.size()
 
+    @cached_property
+    def reach_m(self) -> float:
+        """The range of the scan's farthest point (what a registration's correspondences can reach)."""
+        pts = self.points
+        return float(np.sqrt(np.max(np.einsum("ij,ij->i", pts, pts)))) if len(pts) else 0.0
+
     def coarse(self, voxel_m: float, neighbors: int = 10) -> small_gicp.PointCloud:
         """The scan thinned to ``voxel_m`` with its covariances (for coarse_poses), computed once per size."""
         key = round(float(voxel_m), 6)
@@ -646,7 +746,21 @@ def refine(prepared: PreparedMap, scan: PreparedScan, T0: np.ndarray, descriptor
     stop (rejected as "low-fitness", with that fitness) when it is below this: a caller that needs a pose
     only if it fits nearly as well as one it already has skips the fine stage and the full verification
     for the seeds that clearly do not."""
-    T = np.asarray(T0, dtype=np.float64)
+    T0 = np.asarray(T0, dtype=np.float64)
+    # Every correspondence lies within the scan's reach of the pose plus the widest stage's distance.
+    reach = scan.reach_m + max([config.coarse_range_m[1], *(s.max_correspondence_m for s in config.stages)])
+    target = prepared.target(T0[:3, 3], reach)
+    out = _register(prepared, target, scan, T0, descriptor_distance, config, give_up_below, verification)
+    if not target.covers(out.pose[:3, 3], reach):  # it travelled past its region: again against the whole map
+        out = _register(prepared, prepared.target(), scan, T0, descriptor_distance, config, give_up_below,
+                        verification)
+    return out
+
+
+def _register(prepared: PreparedMap, target: RegistrationTarget, scan: PreparedScan, T0: np.ndarray,
+              descriptor_distance: float, config: RefineConfig, give_up_below: float,
+              verification: VerificationConfig) -> RefineOutcome:
+    T = T0
     converged = True
     iterations = 0
     for stage in config.stages:
@@ -659,11 +773,11 @@ def refine(prepared: PreparedMap, scan: PreparedScan, T0: np.ndarray, descriptor
                                      iterations)
             give_up_below = 0.0
         if stage.registration_type.upper() == "VGICP":
-            res = small_gicp.align(prepared.voxelmap(dist), source, init_T_target_source=T,
+            res = small_gicp.align(target.voxelmap(dist), source, init_T_target_source=T,
                                    max_correspondence_distance=dist, num_threads=config.num_threads,
                                    max_iterations=stage.max_iterations)
         else:
-            res = small_gicp.align(prepared.cloud, source, prepared.tree, init_T_target_source=T,
+            res = small_gicp.align(target.cloud, source, target.tree, init_T_target_source=T,
                                    registration_type=stage.registration_type.upper(),
                                    max_correspondence_distance=dist, num_threads=config.num_threads,
                                    max_iterations=stage.max_iterations)

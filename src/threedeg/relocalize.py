@@ -556,7 +556,12 @@ class Relocalizer:
         else:
             out = refine(self.prepared, scan, h.seed, h.distance, cfg, give_up_below, self.verification)
         shift = float(np.linalg.norm(out.pose[:3, 3] - db.poses[h.row][:3, 3]))
-        return Attempt(h, out, bool(out.verification.accepted and shift <= self.search.max_shift_m), rival)
+        attempt = Attempt(h, out, bool(out.verification.accepted and shift <= self.search.max_shift_m), rival)
+        if not attempt.accepted and not rival and not self.prepared.registration_ready:
+            # A search that goes on past its first seed tries many places: regions would cost it more than the
+            # whole map (a cold start's regional targets pay off for scans the first seed localizes).
+            self.prepared.prepare_registration()
+        return attempt
 
     # ------------------------------------------------------------------------------- 3. rivals
     def look_for_rivals(self, obs: Observation, scan, probe: np.ndarray, trail: Trail) -> None:
