@@ -9,7 +9,9 @@ takes ``--db`` and the first ``--queries`` scans of ``--seq`` (a sequence folder
 from this process (threedeg.ros2.robot: PointCloud2 best effort, as a LiDAR driver publishes). What it measures:
 
 - start-up: from launching the node to its ``ready`` line (the database loaded, the map prepared), and to its
-  first answer (that scan published as soon as the node's readers matched);
+  first answer (that scan published after a request, as soon as the node's readers matched); and, as a robot
+  sees it, a node started with ``--trigger always`` while the robot streams the first scan at 10 Hz: from the
+  launch to its first pose (``streaming_first_answer_s``; the robot already on the wire);
 - latency: ``--located`` scans, one at a time, each after a request on ``/threedeg/relocalize``: from the
   publish call to the PoseWithCovarianceStamped arriving on ``/initialpose`` (successes), and to the status
   (every attempt); median and p95, with the share localized within 0.5 m / 5° of the truth;
@@ -77,6 +79,36 @@ def start_node(db: Path, domain: int, log_path: Path):
     if ready is None or not robot.wait_for_node(60):
         raise SystemExit(f"the node did not start (see {log_path})")
     return proc, robot, t0, ready, log
+
+
+def streaming_start(db: Path, domain: int, xyz: np.ndarray, log_path: Path, rate_hz: float = 10.0) -> dict:
+    """A node launched into a robot's stream (``--trigger always``): seconds from the launch to its first pose."""
+    from threedeg.ros2.robot import Robot
+
+    robot = Robot(domain)
+    stop, sent = threading.Event(), [0]
+
+    def stream():
+        while not stop.is_set():
+            robot.publish(xyz, 500.0 + sent[0] / rate_hz)
+            sent[0] += 1
+            stop.wait(1.0 / rate_hz)
+
+    with open(log_path, "w") as log:
+        t0 = time.monotonic()
+        proc = subprocess.Popen([sys.executable, "-m", "threedeg.cli", "ros2", "--db", str(db), "--domain-id",
+                                 str(domain), "--trigger", "always"], stderr=log, text=True)
+        feeder = threading.Thread(target=stream, daemon=True)
+        feeder.start()
+        try:
+            got = robot.wait_until(lambda r: bool(r.poses) or bool(r.statuses), 60.0)
+            first = round(robot.poses[0][3] - t0, 3) if robot.poses else None
+        finally:
+            stop.set()
+            feeder.join()
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=60)
+    return {"streaming_first_answer_s": first if got else None, "streaming_scans_sent": sent[0]}
 
 
 def percentiles(values) -> dict:
@@ -173,13 +205,15 @@ def main(argv=None) -> int:
     args.work.mkdir(parents=True, exist_ok=True)
     scans, db = prepare(args.work, args.world, args.queries, args.seq, args.db)
     domain = 100 + random.randrange(100)
+    streaming = streaming_start(db, domain, scans[0][0], args.work / "node-streaming.log")
+    domain = 100 + (domain - 99) % 100  # a fresh domain: nothing of the first node's left on the wire
     proc, robot, t0, ready, log = start_node(db, domain, args.work / "node.log")
     try:
         _, _, got = one_answer(robot, scans[0][0], 1.0)
         first = None if got is None else round(got[0]["received_at"] - t0, 3)
         out = {"world": str(args.seq) if args.seq else args.world, "scans": len(scans), "domain": domain,
                "startup_ready_s": round(ready, 3),
-               "startup_first_answer_s": first}
+               "startup_first_answer_s": first, **streaming}
         out.update(measure_latency(robot, scans, args.located))
         out["stream"] = stream(robot, proc, scans, args.messages, args.rate)
         out["stream"]["skipped_malformed"] = sum(s.get("reason") == "malformed" for s in robot.statuses)

@@ -513,13 +513,13 @@ def _read_npy(fpath: Path, sha256: str) -> np.ndarray:
     if not fpath.is_file():
         raise InputError(f"{fpath}: missing")
     with open(fpath, "rb") as f:
-        data = bytearray(fpath.stat().st_size)
-        if f.readinto(data) != len(data):
+        data = np.empty(fpath.stat().st_size, dtype=np.uint8)  # not zeroed first, as a bytearray would be
+        if f.readinto(memoryview(data)) != len(data):
             raise InputError(f"{fpath}: changed while it was read")
-    if hashlib.sha256(data).hexdigest() != sha256:
+    if hashlib.sha256(memoryview(data)).hexdigest() != sha256:
         raise InputError(f"{fpath}: checksum does not match database.json (file changed or damaged)")
     try:
-        head = io.BytesIO(data[:65536])  # a .npy header is at most 64 KiB (format version 2)
+        head = io.BytesIO(data[:65536].tobytes())  # a .npy header is at most 64 KiB (format version 2)
         version = npy_format.read_magic(head)
         if version not in ((1, 0), (2, 0)):
             raise ValueError(f"format version {version}")
