@@ -61,6 +61,7 @@ def phase_locate(seq_dir: Path, db_dir: Path, threads: int, top_k: int, refiner:
     db = PlaceDatabase.load(db_dir)
     db.model.set_threads(threads)
     reloc = Relocalizer(db, Settings().replace(search={"refiner": refiner}, registration={"num_threads": threads}))
+    reloc.prepare()  # per-query latency below: the map's preparation is in load_s
     load_s = time.perf_counter() - t
     n = len(seq) if limit <= 0 else min(limit, len(seq))
     scans = [seq.scan(i).xyz for i in range(n)]  # read before timing: latency is the engine's, not the disk's

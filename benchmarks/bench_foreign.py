@@ -227,7 +227,7 @@ def score(w: ForeignWorld, seq_dir: Path, db_dir: Path, log) -> dict:
     meta = seq.meta
     db = PlaceDatabase.load(db_dir)
     t0 = time.perf_counter()
-    reloc = Relocalizer(db)
+    reloc = Relocalizer(db).prepare()  # per-query latency below: the map's preparation is in ready_s
     ready_s = time.perf_counter() - t0
     places = seq.map_trajectory.poses
     truth = seq.scan_poses.poses

@@ -274,6 +274,12 @@ class Relocalizer:
         self._prepare_yaw_spectra()
         self.class_names = tuple(getattr(db.model, "classes", CLASSES))
 
+    def prepare(self) -> Relocalizer:
+        """Make now what a query may need later: the whole map's covariances and voxel maps. For a caller that
+        times queries or runs many; a cold start without it answers its first scans from regional targets."""
+        self.prepared.prepare_voxelmaps()
+        return self
+
     def _prepare_yaw_spectra(self) -> None:
         # The correlation yaw (3deg-eq) of a query against its pool needs each place's feature spectrum:
         # computing them per query is most of the search step's time, so keep them (when small).

@@ -43,7 +43,7 @@ def evaluate_database(db, dirs, top_k: int = 25, progress=None, settings=None, s
 
     from threedeg.relocalize import Relocalizer
 
-    reloc = Relocalizer(db, settings)
+    reloc = Relocalizer(db, settings).prepare()  # the usage measured is the queries'
     records, notes = [], []
     unusable = 0
     with ResourceMonitor() as mon:
