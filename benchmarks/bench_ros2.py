@@ -10,8 +10,8 @@ from this process (threedeg.ros2.robot: PointCloud2 best effort, as a LiDAR driv
 
 - start-up: from launching the node to its ``ready`` line (the database loaded, the map prepared), and to its
   first answer (that scan published after a request, as soon as the node's readers matched); and, as a robot
-  sees it, a node started with ``--trigger always`` while the robot streams the first scan at 10 Hz: from the
-  launch to its first pose (``streaming_first_answer_s``; the robot already on the wire);
+  sees it, a node started with ``--trigger always`` while the robot streams the scans in turn at 10 Hz: from the
+  launch to its first status and its first pose (``streaming_first_answer_s``; the robot already on the wire);
 - latency: ``--located`` scans, one at a time, each after a request on ``/threedeg/relocalize``: from the
   publish call to the PoseWithCovarianceStamped arriving on ``/initialpose`` (successes), and to the status
   (every attempt); median and p95, with the share localized within 0.5 m / 5° of the truth;
@@ -81,8 +81,9 @@ def start_node(db: Path, domain: int, log_path: Path):
     return proc, robot, t0, ready, log
 
 
-def streaming_start(db: Path, domain: int, xyz: np.ndarray, log_path: Path, rate_hz: float = 10.0) -> dict:
-    """A node launched into a robot's stream (``--trigger always``): seconds from the launch to its first pose."""
+def streaming_start(db: Path, domain: int, scans: list, log_path: Path, rate_hz: float = 10.0) -> dict:
+    """A node launched into a robot's stream of the world's scans in turn (``--trigger always``): seconds from the
+    launch to its first status (an attempt answered) and to its first pose."""
     from threedeg.ros2.robot import Robot
 
     robot = Robot(domain)
@@ -90,7 +91,7 @@ def streaming_start(db: Path, domain: int, xyz: np.ndarray, log_path: Path, rate
 
     def stream():
         while not stop.is_set():
-            robot.publish(xyz, 500.0 + sent[0] / rate_hz)
+            robot.publish(scans[sent[0] % len(scans)][0], 500.0 + sent[0] / rate_hz)
             sent[0] += 1
             stop.wait(1.0 / rate_hz)
 
@@ -101,14 +102,16 @@ def streaming_start(db: Path, domain: int, xyz: np.ndarray, log_path: Path, rate
         feeder = threading.Thread(target=stream, daemon=True)
         feeder.start()
         try:
-            got = robot.wait_until(lambda r: bool(r.poses) or bool(r.statuses), 60.0)
-            first = round(robot.poses[0][3] - t0, 3) if robot.poses else None
+            robot.wait_until(lambda r: bool(r.poses), 60.0)
         finally:
             stop.set()
             feeder.join()
             proc.send_signal(signal.SIGTERM)
             proc.wait(timeout=60)
-    return {"streaming_first_answer_s": first if got else None, "streaming_scans_sent": sent[0]}
+    first_status = min((st["received_at"] for st in robot.statuses if st.get("triggered")), default=None)
+    return {"streaming_first_answer_s": round(robot.poses[0][3] - t0, 3) if robot.poses else None,
+            "streaming_first_status_s": None if first_status is None else round(first_status - t0, 3),
+            "streaming_scans_sent": sent[0]}
 
 
 def percentiles(values) -> dict:
@@ -205,7 +208,7 @@ def main(argv=None) -> int:
     args.work.mkdir(parents=True, exist_ok=True)
     scans, db = prepare(args.work, args.world, args.queries, args.seq, args.db)
     domain = 100 + random.randrange(100)
-    streaming = streaming_start(db, domain, scans[0][0], args.work / "node-streaming.log")
+    streaming = streaming_start(db, domain, scans, args.work / "node-streaming.log")
     domain = 100 + (domain - 99) % 100  # a fresh domain: nothing of the first node's left on the wire
     proc, robot, t0, ready, log = start_node(db, domain, args.work / "node.log")
     try:
