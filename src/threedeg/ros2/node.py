@@ -357,28 +357,6 @@ def serve(worker: Worker, bus: Bus, mailbox: Mailbox, stop: threading.Event, pre
             prepared.prepare_voxelmaps(background=True)
 
 
-class _Loader:
-    """``make()`` in a thread; ``result()`` waits for it and raises what it raised."""
-
-    def __init__(self, make):
-        self._value, self._error = None, None
-        # A daemon: a start that fails in the main thread (no DDS library) exits without waiting for the load.
-        self._thread = threading.Thread(target=self._run, args=(make,), name="threedeg-load", daemon=True)
-        self._thread.start()
-
-    def _run(self, make) -> None:
-        try:
-            self._value = make()
-        except BaseException as exc:  # handed to the main thread, which reports it
-            self._error = exc
-
-    def result(self):
-        self._thread.join()
-        if self._error is not None:
-            raise self._error
-        return self._value
-
-
 def _stop_on_signals(stop: threading.Event) -> dict:
     previous = {}
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -398,6 +376,10 @@ def cmd_ros2(db: Path, domain_id: int | None = None, points: str = "/points", po
     from threedeg.trigger import EventTrigger, TriggerConfig
     from threedeg.viz import check_recording_output, recording
 
+    try:
+        import cyclonedds  # noqa: F401
+    except ImportError:
+        raise InputError(NEEDS_EXTRA) from None
     topics = Topics(points, pose_topic, status_topic, lost_topic, request_topic)
     domain = domain_id_of(domain_id)
     trig = EventTrigger(TriggerConfig(mode=trigger))
@@ -409,21 +391,15 @@ def cmd_ros2(db: Path, domain_id: int | None = None, points: str = "/points", po
         rerun = check_recording_output(rerun, inputs=(db,), spawn=rerun_spawn)
     settings = load_settings(config)
     t0 = time.monotonic()
-    # The database loads beside the DDS library's import and discovery: its reading and checksums let the GIL go.
-    loader = _Loader(lambda: Relocalizer(PlaceDatabase.load(db, lidar=lidar), settings))
-    try:
-        import cyclonedds  # noqa: F401
-    except ImportError:
-        raise InputError(NEEDS_EXTRA) from None
     mailbox, asks, stop, previous = Mailbox(), Asks(), threading.Event(), {}
     # On the wire first: DDS discovery runs while the database loads, and early scans wait in the mailbox.
     bus = Bus(domain, topics, mailbox, asks.on_lost, asks.on_request)
     try:
-        reloc = loader.result()
-        database = reloc.db
+        database = PlaceDatabase.load(db, lidar=lidar)
         if trig.config.mode == "junction" and not database.model.has_classifier:
             raise InputError(f"{db}: the database's model ({database.model.variant}) has no classifier; "
                              "use --trigger always or request")
+        reloc = Relocalizer(database, settings)
         with recording(rerun, rerun_spawn, database) as recorder:
             worker = Worker(reloc, trig, asks, topics, frame_id, top_k, recorder, check_lidar=lidar is None)
             log(f"ready in {time.monotonic() - t0:.2f} s: {len(database)} places, {dds_topic(topics.points)} on "
