@@ -115,8 +115,12 @@ def test_fit_puts_the_gate_above_the_wrong_fits_within_bounds():
     f = np.linspace(0, 1, 101)
     p = [cal.p_right(x) for x in f]
     assert np.all(np.diff(p) >= 0) and p[30] < 0.05 and p[90] > 0.95
-    # rivals: a far pose that fits as well halves (at least) the confidence
-    assert cal.confidence(0.9, 0.9) < 0.5 * cal.confidence(0.9)
+    # rivals: a far pose that fits as well makes it a coin toss at best; one that fits like a wrong pose barely
+    # matters (two poses that far apart are never both right: P(right) of each is conditioned on that)
+    assert cal.confidence(0.9, 0.9) <= 0.5 < cal.confidence(0.9)
+    assert cal.confidence(0.9, 0.5) == pytest.approx(cal.confidence(0.9), abs=0.01)
+    p, q = cal.p_right(0.9), cal.p_right(0.85)
+    assert cal.confidence(0.9, 0.85) == pytest.approx(p * (1 - q) / (1 - p * q))
     # a map whose wrong poses fit like right ones: the gate stops at its bound, the rival search does the rest
     alias = fit_calibration(FitnessSamples(right, (np.array(wrong) + 0.4).tolist()), settings)
     assert alias.gate == cfg.max_gate

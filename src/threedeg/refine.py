@@ -824,8 +824,10 @@ class FitnessCalibration:
         return float(1.0 / (1.0 + np.exp(-np.clip(self.slope * fitness + self.offset, -50.0, 50.0))))
 
     def confidence(self, fitness: float, rival_fitness: float | None = None) -> float:
-        """P(the answer is right and its best rival, a pose far from it, is not)."""
-        return self.p_right(fitness) * (1.0 - self.p_right(rival_fitness))
+        """P(the answer is right | it or its best rival, a pose far from it, is wrong): two poses that far apart are
+        never both right, so each fitness's P(right) is conditioned on that."""
+        p, q = self.p_right(fitness), self.p_right(rival_fitness)
+        return p * (1.0 - q) / (1.0 - p * q) if p * q < 1.0 else 0.0
 
     def to_dict(self) -> dict:
         return {"gate": self.gate, "max_rmse_m": self.max_rmse_m, "min_lambda": self.min_lambda,
