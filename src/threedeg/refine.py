@@ -270,7 +270,9 @@ class PreparedMap:
         if whole is not None or centre is None or not np.isfinite(reach_m):
             return whole or self.prepare_registration()
         centre = np.asarray(centre, dtype=np.float64)
-        with self._target_lock:
+        with self._target_lock:  # (waits out a whole-map preparation under way, then takes it)
+            if self._target is not None:
+                return self._target
             for k, region in enumerate(self._regions):
                 if region.covers(centre, reach_m):
                     self._regions.insert(0, self._regions.pop(k))
