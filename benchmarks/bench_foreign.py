@@ -62,7 +62,7 @@ class ForeignWorld:
     survey: bool = False  # the geometry is first sampled as a survey scan (a .pcd), which then is the world
 
 
-# Seeds 31–51 are used nowhere else (training, validation and other benchmarks use 0–9 and 101).
+# Seeds 31–52 are used nowhere else (training, validation and other benchmarks use 0–9 and 101).
 WORLDS: list[ForeignWorld] = [
     ForeignWorld("tiny-voxel", "tiny-tunnel", {"name": "voxel-centroid", "voxel_m": 0.2}, query_offset_m=2.0,
                  seed=31, queries=40, note="small and fast: a 70 m drift with a branch"),
@@ -84,6 +84,9 @@ WORLDS: list[ForeignWorld] = [
     ForeignWorld("tunnel-slam-os0-aerial", "tunnel", {"name": "slam", "voxel_m": 0.1}, lidar="os0-64",
                  platform="aerial", query_offset_m=3.0, spacing_m=3.0, seed=51,
                  note="an open world of blind-tunnel-slam-aerial's kind (another seed), to study that kind on"),
+    ForeignWorld("mine-slam-vlp16", "mine", {"name": "slam", "ghosts_per_100m": 2.0, "unmapped_per_100m": 1.0},
+                 query_offset_m=5.0, spacing_m=2.0, seed=52,
+                 note="an open world of blind-mine-slam's kind (another seed), to study that kind on"),
     ForeignWorld("jinchuan-os1-128", "mines/jinchuan/2025-04-21-11-04-46.pcd", {"name": "scanned"},
                  lidar="os1-128", query_offset_m=3.0, seed=41,
                  note="the real scanned map itself; queries rendered from its splats (blind until 21 Dec)"),
