@@ -1,7 +1,7 @@
 """`threedeg ros2` against a robot over loopback DDS: messages in, answers out, latency, start-up and memory.
 
     python benchmarks/bench_ros2.py [--world tunnel] [--queries 40] [--located 100] [--messages 10000]
-                                    [--rate 200] [--work DIR] [--db DB --seq SEQUENCE_DIR]
+                                    [--rate 200] [--work DIR] [--db DB --seq SEQUENCE_DIR] [--starts 1]
 
 Simulates WORLD (``tunnel``: a 500 m network; ``--queries`` scans with ground truth) and builds its database, or
 takes ``--db`` and the first ``--queries`` scans of ``--seq`` (a sequence folder: scans and scans.tum), starts
@@ -12,6 +12,7 @@ from this process (threedeg.ros2.robot: PointCloud2 best effort, as a LiDAR driv
   first answer (that scan published after a request, as soon as the node's readers matched); and, as a robot
   sees it, a node started with ``--trigger always`` while the robot streams the scans in turn at 10 Hz: from the
   launch to its first status and its first pose (``streaming_first_answer_s``; the robot already on the wire);
+  with ``--starts N``, the first two over N starts of the node (``startups``: median, min, max);
 - latency: ``--located`` scans, one at a time, each after a request on ``/threedeg/relocalize``: from the
   publish call to the PoseWithCovarianceStamped arriving on ``/initialpose`` (successes), and to the status
   (every attempt); median and p95, with the share localized within 0.5 m / 5° of the truth;
@@ -114,6 +115,24 @@ def streaming_start(db: Path, domain: int, scans: list, log_path: Path, rate_hz:
             "streaming_scans_sent": sent[0]}
 
 
+def start_once(db: Path, domain: int, xyz: np.ndarray, log_path: Path) -> tuple[float, float | None]:
+    """One more start of the node, as the main run's: (seconds to ready, seconds to the first answer)."""
+    proc, robot, t0, ready, log = start_node(db, domain, log_path)
+    try:
+        _, _, got = one_answer(robot, xyz, 1.0)
+        return ready, None if got is None else got[0]["received_at"] - t0
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=60)
+        log.close()
+
+
+def spread(values) -> dict:
+    v = [x for x in values if x is not None]
+    return {"n": len(v), "median": round(float(np.median(v)), 3), "min": round(min(v), 3),
+            "max": round(max(v), 3)} if v else {"n": 0}
+
+
 def percentiles(values) -> dict:
     v = np.asarray(values, dtype=float)
     if not len(v):
@@ -204,12 +223,17 @@ def main(argv=None) -> int:
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "threedeg-bench-ros2")
     ap.add_argument("--db", type=Path, help="an existing database (with --seq: no simulation)")
     ap.add_argument("--seq", type=Path, help="the sequence folder of its scans (scans.tum: the truth)")
+    ap.add_argument("--starts", type=int, default=1, help="starts measured (this machine's start varies by a third)")
     args = ap.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
     scans, db = prepare(args.work, args.world, args.queries, args.seq, args.db)
     domain = 100 + random.randrange(100)
     streaming = streaming_start(db, domain, scans, args.work / "node-streaming.log")
     domain = 100 + (domain - 99) % 100  # a fresh domain: nothing of the first node's left on the wire
+    starts = []
+    for _ in range(args.starts - 1):
+        starts.append(start_once(db, domain, scans[0][0], args.work / "node-start.log"))
+        domain = 100 + (domain - 99) % 100
     proc, robot, t0, ready, log = start_node(db, domain, args.work / "node.log")
     try:
         _, _, got = one_answer(robot, scans[0][0], 1.0)
@@ -217,6 +241,9 @@ def main(argv=None) -> int:
         out = {"world": str(args.seq) if args.seq else args.world, "scans": len(scans), "domain": domain,
                "startup_ready_s": round(ready, 3),
                "startup_first_answer_s": first, **streaming}
+        starts.append((ready, first))
+        out["startups"] = {"starts": len(starts), "ready_s": spread([r for r, _ in starts]),
+                           "first_answer_s": spread([f for _, f in starts])}
         out.update(measure_latency(robot, scans, args.located))
         out["stream"] = stream(robot, proc, scans, args.messages, args.rate)
         out["stream"]["skipped_malformed"] = sum(s.get("reason") == "malformed" for s in robot.statuses)
