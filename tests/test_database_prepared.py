@@ -11,7 +11,7 @@ import small_gicp
 from threedeg.config import Settings
 from threedeg.database import PlaceDatabase
 from threedeg.errors import InputError
-from threedeg.geometry import pose_error
+from threedeg.geometry import pose_error, yaw_pose
 from threedeg.refine import NearMapGrid, PreparedMap, prepare_scan, refine
 from threedeg.relocalize import Relocalizer
 
@@ -184,10 +184,7 @@ def test_voxel_maps_built_in_the_background_are_whole(tiny_world):
 
 
 def _seed(truth, dx=0.8, yaw_deg=4.0):
-    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
-    turn = np.eye(4)
-    turn[:2, :2] = [[c, -s], [s, c]]
-    seed = truth @ turn
+    seed = truth @ yaw_pose(np.radians(yaw_deg))
     seed[0, 3] += dx
     return seed
 

@@ -266,7 +266,8 @@ class Relocalizer:
         # The stored map was thinned with the database's voxel: registration keeps that, the rest is ours.
         self.refine_config = replace(settings.registration, map_voxel_m=db.config.refine.map_voxel_m)
         self.paper_config = PaperRefineConfig(num_threads=self.refine_config.num_threads)
-        # Built once here, not on the first query; its voxel maps on first use (a query needs two of the three).
+        # Built once here, not on the first query: the k-d tree and the grids; the covariances and voxel maps
+        # when a registration needs them (regions of the map first, for a cold start; ``prepare``).
         self.prepared = db.prepared_map
         self.prepared.near_grid(self.search.prescore_m)
         self.prepared.near_grid(self.verification.inlier_m, cover=True)  # verify's nearest-point lookups
@@ -397,8 +398,7 @@ class Relocalizer:
         reach = int(cfg.prescore_shift_m // cfg.prescore_shift_step_m)
         if reach < 1 or len(seeds) == 0:
             return seeds
-        few = probe[np.linspace(0, len(probe) - 1, min(cfg.prescore_shift_points, len(probe))).astype(int)]
-        scores = grid.share_near_shifted(few, seeds, step, reach)
+        scores = grid.share_near_shifted(probe_points(probe, cfg.prescore_shift_points), seeds, step, reach)
         own = scores.shape[1] // 2
         best = np.argmax(scores, axis=1)
         best = np.where(scores[np.arange(len(seeds)), best] - scores[:, own] > cfg.prescore_shift_gain, best, own)
