@@ -21,20 +21,43 @@ from threedeg.sim.map_styles import DriftField, resolve_map_style, voxel_centroi
 from threedeg.sim.slam_map import voxel_keys as _voxel_keys
 
 FAST_LIDAR = LidarModel("vlp16-fast", 16, -15.0, 15.0, 450, 0.3, 100.0, PRESETS["vlp16"].elevations_deg)
-# sha256 over `sha256sum` lines of every file of `threedeg simulate tiny-tunnel --seed 0`, recorded before map
-# styles were added (commit 0c86dff). A change to the default simulation changes it.
-DEFAULT_FINGERPRINT = "b026d2a3d9ff9669dd6f40c081c0c1ed646c5a4ec4fec59cb51259ba3e470310"
+# What `threedeg simulate tiny-tunnel --seed 0` (the default style) makes, as sums that a change to the default
+# simulation moves and the last bits of another CPU's ray casting and SIMD maths do not (a sha256 of the files,
+# recorded before map styles were added at 0c86dff, differs between hosts): trajectories and labels as drawn, the
+# map's and the scans' points to 0.2 % in count and 1 cm in their means.
+DEFAULT_SUMMARY = {
+    "labels.csv": "f7140580b816a672", "map_labels.csv": "e6c23f6c4e4b95b9",
+    "map_trajectory.tum": (54, [1763.4702, 978.9742, -56.9246, 61.4646]),
+    "scans.tum": (74, [11804.9166, 1510.1675, -209.3293, 130.8771]),
+    "map": (140071, [18.2957, -2.2493, 2.1847], [10.6876, 7.5144, 1.6346]),
+    "scans": (74, 2059252, [-0.0055, 0.0257, 0.1342]),
+}
 
 
-def _fingerprint(root: Path) -> str:
-    lines = sorted((f"./{p.relative_to(root).as_posix()}", hashlib.sha256(p.read_bytes()).hexdigest())
-                   for p in root.rglob("*") if p.is_file())
-    return hashlib.sha256("".join(f"{h}  {name}\n" for name, h in lines).encode()).hexdigest()
+def _sha16(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
-def test_default_style_is_bit_identical_to_before(tmp_path):
+def test_default_style_makes_the_world_it_made_before(tmp_path):
     out = simulate_sequence("tiny-tunnel", tmp_path / "seq", seed=0, map_style="default")
-    assert _fingerprint(out) == DEFAULT_FINGERPRINT
+    want = DEFAULT_SUMMARY
+    for name in ("labels.csv", "map_labels.csv"):
+        assert _sha16(out / name) == want[name], name
+    for name in ("map_trajectory.tum", "scans.tum"):
+        t = read_trajectory(out / name)
+        rows = np.column_stack([t.timestamps, t.positions])
+        assert len(rows) == want[name][0] and np.allclose(rows.sum(0), want[name][1], atol=1e-3), name
+    seq = Sequence.open(out, need_map=True)
+    m = seq.map.xyz.astype(np.float64)
+    n, mean, std = want["map"]
+    assert abs(len(m) - n) <= 0.002 * n and np.allclose(m.mean(0), mean, atol=0.01) and np.allclose(m.std(0), std,
+                                                                                                     atol=0.01)
+    files, points, mean_of_means = want["scans"]
+    scans = [seq.scan(i).xyz.astype(np.float64) for i in range(len(seq))]
+    assert len(scans) == files and abs(sum(map(len, scans)) - points) <= 0.002 * points
+    assert np.allclose(np.mean([s.mean(0) for s in scans], axis=0), mean_of_means, atol=0.01)
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["map"].pop("points") == len(m) and meta["label_counts"] == {"straight": 43, "junction": 23, "turn": 8}
 
 
 def test_voxel_centroids_one_point_per_voxel_at_its_centroid():
