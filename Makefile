@@ -12,6 +12,9 @@ $(STAMP): pyproject.toml
 	# The CPU build of PyTorch first: a bare `torch` requirement would pull a multi-GB CUDA build.
 	$(BIN)/pip install -q torch==2.13.0 || $(BIN)/pip install -q torch --index-url https://download.pytorch.org/whl/cpu
 	$(BIN)/pip install -q -e '.[train,dev,ros2,viz]'
+	# Bytecode now, as a wheel's install does: an editable install leaves it to the first import, which writes
+	# none where PYTHONDONTWRITEBYTECODE is set, and then every start compiles the package again (~0.1 s).
+	$(BIN)/python -m compileall -q src/threedeg
 	touch $(STAMP)
 
 install: $(STAMP)

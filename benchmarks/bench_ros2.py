@@ -12,7 +12,9 @@ from this process (threedeg.ros2.robot: PointCloud2 best effort, as a LiDAR driv
   first answer (that scan published after a request, as soon as the node's readers matched); and, as a robot
   sees it, a node started with ``--trigger always`` while the robot streams the scans in turn at 10 Hz: from the
   launch to its first status and its first pose (``streaming_first_answer_s``; the robot already on the wire);
-  with ``--starts N``, the first two over N starts of the node (``startups``: median, min, max);
+  with ``--starts N``, the first two over N starts of the node (``startups``: median, min, max); with
+  ``--start-scans K`` the starts' first scans are the first K in turn, each beside what it costs the node once warm
+  (``startups.per_scan``: a scan that one registration localizes and one that tries 24 places differ warm too);
 - latency: ``--located`` scans, one at a time, each after a request on ``/threedeg/relocalize``: from the
   publish call to the PoseWithCovarianceStamped arriving on ``/initialpose`` (successes), and to the status
   (every attempt); median and p95, with the share localized within 0.5 m / 5° of the truth;
@@ -115,16 +117,34 @@ def streaming_start(db: Path, domain: int, scans: list, log_path: Path, rate_hz:
             "streaming_scans_sent": sent[0]}
 
 
-def start_once(db: Path, domain: int, xyz: np.ndarray, log_path: Path) -> tuple[float, float | None]:
-    """One more start of the node, as the main run's: (seconds to ready, seconds to the first answer)."""
+def start_once(db: Path, domain: int, xyz: np.ndarray, log_path: Path) -> tuple[float, float | None, dict]:
+    """One more start of the node, as the main run's: (seconds to ready, seconds to the first answer, its status)."""
     proc, robot, t0, ready, log = start_node(db, domain, log_path)
     try:
         _, _, got = one_answer(robot, xyz, 1.0)
-        return ready, None if got is None else got[0]["received_at"] - t0
+        return ready, None if got is None else got[0]["received_at"] - t0, {} if got is None else got[0]
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=60)
         log.close()
+
+
+def bytecode_cached() -> bool:
+    """Whether threedeg's modules start from compiled bytecode (as an installed wheel's do; ``make install``
+    compiles them): without it every start compiles the package first, ~0.1 s of the figures here."""
+    import importlib.util
+
+    import threedeg
+
+    def fresh(source: Path) -> bool:  # the .pyc header's source mtime and size (PEP 552, timestamp-based)
+        cached = Path(importlib.util.cache_from_source(str(source)))
+        if not cached.is_file():
+            return False
+        head, st = cached.read_bytes()[:16], source.stat()
+        return (int.from_bytes(head[8:12], "little") == int(st.st_mtime) & 0xFFFFFFFF
+                and int.from_bytes(head[12:16], "little") == st.st_size & 0xFFFFFFFF)
+
+    return all(fresh(p) for p in Path(threedeg.__file__).parent.rglob("*.py"))
 
 
 def spread(values) -> dict:
@@ -144,7 +164,7 @@ def percentiles(values) -> dict:
 def one_answer(robot, xyz: np.ndarray, stamp: float, timeout_s: float = 30.0):
     """Request, publish, wait: (ms to the status, ms to the pose or None, the status)."""
     robot.request()
-    time.sleep(0.05)  # the request is on its way before the scan: the next scan answers it
+    time.sleep(0.01)  # the request is on its way before the scan (the node takes asks first): the scan answers it
     n = len(robot.statuses)
     t = time.monotonic()
     robot.publish(xyz, stamp)
@@ -162,10 +182,11 @@ def one_answer(robot, xyz: np.ndarray, stamp: float, timeout_s: float = 30.0):
 def measure_latency(robot, scans, located: int) -> dict:
     from threedeg.refine import relative_pose_error
 
-    to_status, to_pose, right = [], [], 0
+    to_status, to_pose, right, each = [], [], 0, []
     for k in range(located):
         xyz, truth = scans[k % len(scans)]
         s_ms, p_ms, got = one_answer(robot, xyz, 1000.0 + k)
+        each.append(None if got is None else round(s_ms, 1))
         if got is None:
             continue
         to_status.append(s_ms)
@@ -174,7 +195,8 @@ def measure_latency(robot, scans, located: int) -> dict:
             dt, dr = relative_pose_error(got[1][1], truth)
             right += dt < 0.5 and dr < 5.0
     return {"publish_to_pose_ms": percentiles(to_pose), "publish_to_status_ms": percentiles(to_status),
-            "attempts": len(to_status), "localized_right": right, "requested": located}
+            "attempts": len(to_status), "localized_right": right, "requested": located,
+            "publish_to_status_each_ms": each}
 
 
 def stream(robot, proc, scans, messages: int, rate: float) -> dict:
@@ -224,27 +246,37 @@ def main(argv=None) -> int:
     ap.add_argument("--db", type=Path, help="an existing database (with --seq: no simulation)")
     ap.add_argument("--seq", type=Path, help="the sequence folder of its scans (scans.tum: the truth)")
     ap.add_argument("--starts", type=int, default=1, help="starts measured (this machine's start varies by a third)")
+    ap.add_argument("--start-scans", type=int, default=1,
+                    help="the starts' first scans taken in turn from the first N (an easy scan and a hard one differ)")
     args = ap.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
     scans, db = prepare(args.work, args.world, args.queries, args.seq, args.db)
     domain = 100 + random.randrange(100)
     streaming = streaming_start(db, domain, scans, args.work / "node-streaming.log")
     domain = 100 + (domain - 99) % 100  # a fresh domain: nothing of the first node's left on the wire
-    starts = []
-    for _ in range(args.starts - 1):
-        starts.append(start_once(db, domain, scans[0][0], args.work / "node-start.log"))
+    starts, kinds = [], max(1, min(args.start_scans, len(scans)))
+    for k in range(args.starts - 1):
+        starts.append((k % kinds, *start_once(db, domain, scans[k % kinds][0], args.work / "node-start.log")))
         domain = 100 + (domain - 99) % 100
     proc, robot, t0, ready, log = start_node(db, domain, args.work / "node.log")
     try:
-        _, _, got = one_answer(robot, scans[0][0], 1.0)
+        last = (args.starts - 1) % kinds
+        _, _, got = one_answer(robot, scans[last][0], 1.0)
         first = None if got is None else round(got[0]["received_at"] - t0, 3)
         out = {"world": str(args.seq) if args.seq else args.world, "scans": len(scans), "domain": domain,
-               "startup_ready_s": round(ready, 3),
+               "bytecode_cached": bytecode_cached(), "startup_ready_s": round(ready, 3),
                "startup_first_answer_s": first, **streaming}
-        starts.append((ready, first))
-        out["startups"] = {"starts": len(starts), "ready_s": spread([r for r, _ in starts]),
-                           "first_answer_s": spread([f for _, f in starts])}
-        out.update(measure_latency(robot, scans, args.located))
+        starts.append((last, ready, first, {} if got is None else got[0]))
+        out["startups"] = {"starts": len(starts), "ready_s": spread([r for _, r, _, _ in starts]),
+                           "first_answer_s": spread([f for _, _, f, _ in starts])}
+        out.update(measure_latency(robot, scans, max(args.located, kinds)))
+        warm = out.pop("publish_to_status_each_ms")
+        # Each first scan's start beside what the same scan costs the node once warm (its registrations differ).
+        out["startups"]["per_scan"] = [
+            {"scan": i, "first_answer_s": [round(f, 3) for j, _, f, _ in starts if j == i and f is not None],
+             "localized": next((st.get("success") for j, _, _, st in starts if j == i), None),
+             "registrations": next((st.get("attempts") for j, _, _, st in starts if j == i), None),
+             "warm_publish_to_status_ms": warm[i] if i < len(warm) else None} for i in range(kinds)]
         out["stream"] = stream(robot, proc, scans, args.messages, args.rate)
         out["stream"]["skipped_malformed"] = sum(s.get("reason") == "malformed" for s in robot.statuses)
     finally:

@@ -101,6 +101,40 @@ def test_refuses_changed_arrays_and_another_model(built, tmp_path):
         PlaceDatabase.load(db_dir2)
 
 
+def test_a_deferred_load_reads_the_same_arrays_and_refuses_the_same_files(built, tmp_path):
+    """``load(defer=True)`` reads w in a thread beside the caller: the same bytes once done, and a changed w.npy
+    raises where w is asked for (``wait_checked``, a locate) instead of at load."""
+    root, seq, db = built
+    deferred = PlaceDatabase.load(root / "db", defer=True)
+    assert deferred.w_shape == db.w.shape
+    assert deferred.wait_checked().w.dtype == db.w.dtype and deferred.w.tobytes() == db.w.tobytes()
+    db_dir = _copy(root / "db", tmp_path / "db")
+    w = np.load(db_dir / "w.npy")
+    w[-1, 0, 0] += 1.0
+    np.save(db_dir / "w.npy", w)
+    with pytest.raises(InputError, match="w.npy: checksum"):
+        PlaceDatabase.load(db_dir)
+    changed = PlaceDatabase.load(db_dir, defer=True)  # the header alone is read at load
+    with pytest.raises(InputError, match="w.npy: checksum"):
+        changed.wait_checked()
+    from threedeg.relocalize import Relocalizer
+
+    with pytest.raises(InputError, match="w.npy: checksum"):
+        Relocalizer(PlaceDatabase.load(db_dir, defer=True)).locate(seq.scan(0).xyz)
+
+
+def test_the_floor_percentile_is_numpys(built):
+    """floor_height's percentile is np.percentile's, to the bit (without np.unique's first-call import)."""
+    from threedeg.database import percentile_linear
+
+    rng = np.random.default_rng(7)
+    for n in (1, 2, 3, 4, 30, 31, 97, 1000, 27001):
+        for dtype in (np.float32, np.float64):
+            a = (rng.normal(size=n) * rng.uniform(0.1, 50)).astype(dtype)
+            for q in (0.0, 5.0, 37.5, 50.0, 95.0, 100.0):
+                assert percentile_linear(a, q) == np.percentile(a, q), (n, dtype, q)
+
+
 def _cli(*args):
     return subprocess.run([sys.executable, "-m", "threedeg.cli", *map(str, args)], capture_output=True, text=True)
 

@@ -26,6 +26,7 @@ import hashlib
 import io
 import json
 import shutil
+import threading
 import time
 from collections import deque
 from dataclasses import asdict, dataclass, field
@@ -231,7 +232,20 @@ def floor_height(points_local: np.ndarray, radius_m: float = 10.0) -> float:
     z_below = z[(z < -0.2) & (x * x + y * y < radius_m ** 2)]
     if len(z_below) < 30:
         return float("nan")
-    return float(-np.percentile(z_below, 5))
+    return -percentile_linear(z_below, 5.0)
+
+
+def percentile_linear(values: np.ndarray, q: float) -> float:
+    """``np.percentile(values, q)`` of a 1-D array (its default, linear method), to the bit: numpy 2's percentile
+    calls np.unique, whose first call imports numpy.ma (~20 ms of every process's first query)."""
+    n = len(values)
+    at = (n - 1) * (q / 100.0)
+    lo = min(int(np.floor(at)), n - 1)
+    hi = min(lo + 1, n - 1)
+    part = np.partition(values, [lo, hi])
+    below, above, t = part[lo], part[hi], at - lo  # a Python float: the arithmetic stays in the values' dtype
+    step = above - below
+    return float(above - step * (1.0 - t) if t >= 0.5 else below + step * t)
 
 
 def load_model(path: str | Path | None):
@@ -287,7 +301,7 @@ class PlaceDatabase:
         self.poses = poses
         self.place_ids = place_ids
         self.q = q
-        self.w = w
+        self.w = w  # an array, or a DeferredArray still being read (the property waits for it)
         self.classes = classes
         self.map_points = map_points
         self.lidar = lidar
@@ -305,6 +319,29 @@ class PlaceDatabase:
 
     def __len__(self) -> int:
         return len(self.poses)
+
+    @property
+    def w(self) -> np.ndarray:
+        """(N, …) float32 yaw features; waits for a deferred read (``load(defer=True)``) and raises its error."""
+        w = self._w
+        if isinstance(w, DeferredArray):
+            self._w = w = w.result()
+        return w
+
+    @w.setter
+    def w(self, value) -> None:
+        self._w = value
+
+    @property
+    def w_shape(self) -> tuple[int, ...]:
+        """The shape of ``w``, known before a deferred read ends."""
+        return tuple(self._w.shape)
+
+    def wait_checked(self) -> PlaceDatabase:
+        """Wait for the arrays whose reading and checks were deferred; InputError if one fails them. An answer
+        made from this database is reported only after this."""
+        _ = self.w
+        return self
 
     @property
     def prepared_map(self) -> PreparedMap:
@@ -455,9 +492,14 @@ class PlaceDatabase:
         return path
 
     @classmethod
-    def load(cls, path: str | Path, lidar: LidarModel | str | None = None, model=None) -> PlaceDatabase:
+    def load(cls, path: str | Path, lidar: LidarModel | str | None = None, model=None,
+             defer: bool = False) -> PlaceDatabase:
         """Read a database folder. Refuses another format version, tampered arrays, a model that is not the
-        one the descriptors were made with, and (when ``lidar`` is given) scans from another LiDAR."""
+        one the descriptors were made with, and (when ``lidar`` is given) scans from another LiDAR.
+
+        ``defer``: the yaw features (most of a large map's bytes) are read and checked in a thread while the
+        caller prepares; ``w`` and ``wait_checked`` wait for them and raise what the checks found, so a
+        caller that reports answers only after ``wait_checked`` refuses the same databases."""
         path = Path(path)
         header_path = path / "database.json"
         if not path.is_dir():
@@ -494,7 +536,7 @@ class PlaceDatabase:
         if not isinstance(meta, dict):
             raise InputError(f"{header_path}: 'meta' must be a mapping")
         calibration = _calibration_from_header(header.get("calibration"), header_path)
-        arrays = _read_arrays(path, files)
+        arrays = _read_arrays(path, files, deferred=("w",) if defer else ())
         model, model_dir = _database_model(path, header.get("model"), model)
         # Checksums only say the files are the ones database.json lists, not that they agree with it or with
         # the model (a buggy writer, or a stranger who re-hashed them): every array is checked, vectorised.
@@ -517,29 +559,96 @@ def _read_npy(fpath: Path, sha256: str) -> np.ndarray:
         if f.readinto(memoryview(data)) != len(data):
             raise InputError(f"{fpath}: changed while it was read")
     if hashlib.sha256(memoryview(data)).hexdigest() != sha256:
-        raise InputError(f"{fpath}: checksum does not match database.json (file changed or damaged)")
-    try:
-        head = io.BytesIO(data[:65536].tobytes())  # a .npy header is at most 64 KiB (format version 2)
-        version = npy_format.read_magic(head)
-        if version not in ((1, 0), (2, 0)):
-            raise ValueError(f"format version {version}")
-        read_header = npy_format.read_array_header_1_0 if version == (1, 0) else npy_format.read_array_header_2_0
-        shape, fortran, dtype = read_header(head)
-        if dtype.hasobject:
-            raise ValueError("an array of Python objects")
-        count = int(np.prod(shape, dtype=np.int64))
-        arr = np.frombuffer(data, dtype=dtype, count=count, offset=head.tell())
-    except (ValueError, EOFError) as exc:
-        raise InputError(f"{fpath}: not a plain .npy array ({exc or 'empty file'})") from None
+        raise _checksum_error(fpath)
+    shape, fortran, dtype, offset = _npy_header(data[:65536].tobytes(), fpath)
+    if offset + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize > len(data):
+        raise InputError(f"{fpath}: not a plain .npy array (shorter than its header says)")
+    arr = np.frombuffer(data, dtype=dtype, count=int(np.prod(shape, dtype=np.int64)), offset=offset)
     return arr.reshape(shape, order="F" if fortran else "C")
 
 
-def _read_arrays(path: Path, files: dict) -> dict:
-    """Every array database.json lists, its checksum checked, read without running code (None: not listed)."""
-    arrays = {}
+def _checksum_error(fpath: Path) -> InputError:
+    return InputError(f"{fpath}: checksum does not match database.json (file changed or damaged)")
+
+
+def _npy_header(head: bytes, fpath: Path) -> tuple[tuple[int, ...], bool, np.dtype, int]:
+    """(shape, Fortran order, dtype, offset of the data) of a .npy file from its first bytes (a header is at
+    most 64 KiB, format version 2), without running code."""
+    try:
+        stream = io.BytesIO(head)
+        version = npy_format.read_magic(stream)
+        if version not in ((1, 0), (2, 0)):
+            raise ValueError(f"format version {version}")
+        read_header = npy_format.read_array_header_1_0 if version == (1, 0) else npy_format.read_array_header_2_0
+        shape, fortran, dtype = read_header(stream)
+        if dtype.hasobject:
+            raise ValueError("an array of Python objects")
+    except (ValueError, EOFError) as exc:
+        raise InputError(f"{fpath}: not a plain .npy array ({exc or 'empty file'})") from None
+    return tuple(shape), bool(fortran), dtype, stream.tell()
+
+
+class DeferredArray:
+    """An array file read in a thread of its own, as ``_read_npy`` would, its checksum and finite values checked
+    there: the header is read at once (shape and dtype are known), the bytes while the caller goes on. Reading
+    and hashing let the GIL go, so the thread runs beside the caller's own work (a k-d tree, imports)."""
+
+    def __init__(self, fpath: Path, sha256: str):
+        if not fpath.is_file():
+            raise InputError(f"{fpath}: missing")
+        with open(fpath, "rb") as f:
+            head = f.read(65536)
+        self.fpath, self._sha256 = fpath, sha256
+        self.shape, self._fortran, self.dtype, self._offset = _npy_header(head, fpath)
+        self._size = self._offset + int(np.prod(self.shape, dtype=np.int64)) * self.dtype.itemsize
+        self._array: np.ndarray | None = None
+        self._error: Exception | None = None
+        # A daemon: a load that fails on another file must not wait for this one's reading.
+        self._thread = threading.Thread(target=self._read, name=f"threedeg-read-{fpath.name}", daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        try:
+            arr = np.empty(self.shape, self.dtype, order="F" if self._fortran else "C")
+            with open(self.fpath, "rb") as f:
+                head = f.read(self._offset)
+                got = f.readinto(memoryview(arr.reshape(-1, order="A")).cast("B"))
+                extra = f.read(1)
+            if len(head) != self._offset or got != arr.nbytes or extra:
+                raise InputError(f"{self.fpath}: changed while it was read")
+            digest = hashlib.sha256(head)
+            digest.update(memoryview(arr.reshape(-1, order="A")).cast("B"))
+            if digest.hexdigest() != self._sha256:
+                raise _checksum_error(self.fpath)
+            if not _all_finite(arr):
+                raise InputError(f"{self.fpath}: NaN or infinite values")
+            self._array = arr
+        except Exception as exc:  # raised where the array is asked for
+            self._error = exc
+
+    def result(self) -> np.ndarray:
+        """The array once read and checked; what the reading raised, else."""
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._array
+
+
+def _all_finite(arr: np.ndarray) -> bool:
+    """Whether every value is finite: a finite sum says so (NaN and ±inf carry through it) at a fifth of
+    isfinite's cost on a large array; only a non-finite sum (or an overflow) needs the element test."""
+    return bool(np.isfinite(arr.sum())) or bool(np.isfinite(arr).all())
+
+
+def _read_arrays(path: Path, files: dict, deferred: tuple[str, ...] = ()) -> dict:
+    """Every array database.json lists, its checksum checked, read without running code (None: not listed);
+    those named in ``deferred`` as DeferredArray, started first so that they read beside the others."""
+    arrays = {name: DeferredArray(path / f"{name}.npy", files[f"{name}.npy"])
+              for name in deferred if f"{name}.npy" in files}
     for name in _ARRAYS:
         fname = f"{name}.npy"
-        arrays[name] = _read_npy(path / fname, files[fname]) if fname in files else None
+        if name not in arrays:
+            arrays[name] = _read_npy(path / fname, files[fname]) if fname in files else None
     for name in ("poses", "place_ids", "q", "w", "map_points"):
         if arrays[name] is None:
             raise InputError(f"{path}: {name}.npy is missing from database.json")
@@ -709,7 +818,7 @@ def _check_arrays(arrays: dict, places, model, path: Path) -> None:
         raise bad("q", "NaN or infinite values")
     if (np.abs(np.einsum("ij,ij->i", q, q, dtype=np.float64) - 1.0) > 2e-3).any():
         raise bad("q", "descriptors are not unit vectors")
-    if not np.isfinite(arrays["w"]).all():
+    if not isinstance(arrays["w"], DeferredArray) and not _all_finite(arrays["w"]):  # (a deferred one checks itself)
         raise bad("w", "NaN or infinite values")
     if classes is not None and (not ((classes >= 0) & (classes <= 1)).all()  # NaN fails too
                                 or (np.abs(classes.sum(axis=1, dtype=np.float64) - 1.0) > 1e-3).any()):

@@ -286,14 +286,15 @@ class Relocalizer:
         # computing them per query is most of the search step's time, so keep them (when small).
         db, cfg = self.db, self.search
         self._w_spectra = self._neighbours = self._map_spectra = None
-        if getattr(db.model, "variant", None) != "3deg-eq" or db.w.ndim != 3:
+        shape = db.w_shape  # (not db.w: a deferred read goes on beside the start)
+        if getattr(db.model, "variant", None) != "3deg-eq" or len(shape) != 3:
             return
-        cols = db.w.shape[-1]
-        if db.w.shape[0] * db.w.shape[1] * (cols // 2 + 1) * 8 <= cfg.spectra_cache_mb * 2 ** 20:
+        cols = shape[-1]
+        if shape[0] * shape[1] * (cols // 2 + 1) * 8 <= cfg.spectra_cache_mb * 2 ** 20:
             # Filled as queries ask (_place_spectra): a query's pool is ~100 places, and a cold start should not
             # pay for all of them (np.zeros reserves the memory without touching it).
-            self._w_spectra = np.zeros((db.w.shape[0], db.w.shape[1], cols // 2 + 1), np.complex64)
-            self._have_spectra = np.zeros(db.w.shape[0], dtype=bool)
+            self._w_spectra = np.zeros((shape[0], shape[1], cols // 2 + 1), np.complex64)
+            self._have_spectra = np.zeros(shape[0], dtype=bool)
         if cfg.yaw_consensus_sigma_m > 0:
             if self._w_spectra is not None:
                 self._w_spectra = spectra(db.w)
@@ -359,6 +360,7 @@ class Relocalizer:
         t2 = time.perf_counter()
         timing = {"descriptor": obs.descriptor_ms, "search": 1000 * (t1 - t0), "refine": 1000 * (t2 - t1)}
         timing["total"] = timing["descriptor"] + timing["search"] + timing["refine"]
+        self.db.wait_checked()  # no answer from a database whose deferred checks fail
         return self._result(obs, ranking, trail, decision, timing)
 
     # ------------------------------------------------------------------------------- 1. rank
@@ -444,7 +446,8 @@ class Relocalizer:
 
     def _place_spectra(self, idx) -> np.ndarray:
         idx = np.asarray(idx, dtype=np.int64)
-        missing = np.unique(idx[~self._have_spectra[idx]])
+        # Sorted and once each, as np.unique gives them (whose first call imports numpy.ma: ~20 ms).
+        missing = np.flatnonzero(np.bincount(idx[~self._have_spectra[idx]], minlength=len(self._have_spectra)))
         if len(missing):
             self._w_spectra[missing] = spectra(self.db.w[missing])
             self._have_spectra[missing] = True
@@ -761,7 +764,9 @@ def cmd_locate(scan: Path, db: Path, top_k: int = 10, json_out: bool = False, co
     # As `run` does, a scan from another sensor than the database's is refused. One scan is judged only when it
     # shows a known sensor: noise or a single beam in range makes up custom ones (a 36-beam VLP-16).
     shown = detect_lidar_or_none([cloud])
-    database = PlaceDatabase.load(db, lidar=shown if shown is not None and shown.name in PRESETS else None)
+    # Deferred: the yaw features are read and checked while the map is prepared; locate waits for them.
+    database = PlaceDatabase.load(db, lidar=shown if shown is not None and shown.name in PRESETS else None,
+                                  defer=True)
     result = Relocalizer(database, settings).locate(cloud.xyz, top_k=top_k, source=str(scan))
     from threedeg.viz import recording
 

@@ -72,6 +72,7 @@ ARRAY_CASES = {
     "map-1d": ("map_points", np.ravel, "map_points.npy"),
     "map-m-by-4": ("map_points", lambda m: np.column_stack([m, np.ones(len(m), m.dtype)]), "map_points.npy"),
     "w-wrong-width": ("w", lambda w: np.ascontiguousarray(w[..., : w.shape[-1] // 2]), "w.npy"),
+    "w-nan": ("w", _nan, "w.npy"),  # locate reads w in a thread of its own: its checks must hold there too
     "ids-minus-5": ("place_ids", _ids_minus_5, "place_ids.npy"),
     "classes-n-by-5": ("classes", lambda c: np.full((len(c), 5), 0.2, c.dtype), "classes.npy"),
     "poses-nan": ("poses", _nan_pose, "poses.npy"),

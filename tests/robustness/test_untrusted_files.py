@@ -50,6 +50,16 @@ def test_tampered_database_array_is_refused(db_copy, scan_path):
     assert_refused(cli("locate", scan_path, "--db", db_copy), "poses.npy", "checksum")
 
 
+def test_tampered_yaw_features_are_refused(db_copy, scan_path):
+    """w.npy is read beside the map's preparation (a deferred read): its checksum still stops the answer."""
+    w = np.load(db_copy / "w.npy")
+    w[len(w) // 2] *= 1.01
+    np.save(db_copy / "w.npy", w)
+    r = cli("locate", scan_path, "--db", db_copy, "--json")
+    assert_refused(r, "w.npy", "checksum")
+    assert r.stdout == ""
+
+
 def test_database_array_of_the_wrong_shape_is_refused(db_copy, scan_path):
     np.save(db_copy / "poses.npy", np.zeros((3, 3)))
     _rehash(db_copy, "poses.npy")

@@ -119,11 +119,12 @@ class Bus:
         out = Qos(Policy.Reliability.Reliable(max_blocking_time=duration(milliseconds=100)),
                   Policy.History.KeepLast(10), Policy.Durability.Volatile, xcdr1)
         self.participant = dp = DomainParticipant(domain_id)
+        # The asks first: a request that came with a scan is taken before it, so that scan answers it.
         self._readers = [
-            (DataReader(dp, Topic(dp, dds_topic(topics.points), m.PointCloud2), qos=scans_in), mailbox.put),
             (DataReader(dp, Topic(dp, dds_topic(topics.lost), m.Bool), qos=control_in),
              lambda msg: msg.data and on_lost()),
             (DataReader(dp, Topic(dp, dds_topic(topics.request), m.Empty), qos=control_in), lambda msg: on_request()),
+            (DataReader(dp, Topic(dp, dds_topic(topics.points), m.PointCloud2), qos=scans_in), mailbox.put),
         ]
         self.pose_writer = DataWriter(dp, Topic(dp, dds_topic(topics.pose), m.PoseWithCovarianceStamped), qos=out)
         self.status_writer = DataWriter(dp, Topic(dp, dds_topic(topics.status), m.String), qos=out)
@@ -395,7 +396,7 @@ def cmd_ros2(db: Path, domain_id: int | None = None, points: str = "/points", po
     # On the wire first: DDS discovery runs while the database loads, and early scans wait in the mailbox.
     bus = Bus(domain, topics, mailbox, asks.on_lost, asks.on_request)
     try:
-        database = PlaceDatabase.load(db, lidar=lidar)
+        database = PlaceDatabase.load(db, lidar=lidar, defer=True)  # every answer waits for its checks
         if trig.config.mode == "junction" and not database.model.has_classifier:
             raise InputError(f"{db}: the database's model ({database.model.variant}) has no classifier; "
                              "use --trigger always or request")

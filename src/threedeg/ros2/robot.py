@@ -43,7 +43,7 @@ class Robot:
             if (self.clouds.get_matched_subscriptions() and self._status.get_matched_publications()
                     and self.requests.get_matched_subscriptions() and self._poses.get_matched_publications()):
                 return True
-            time.sleep(0.05)
+            time.sleep(0.005)  # fine enough not to add to a measured start
         return False
 
     def node_endpoints(self) -> dict:
