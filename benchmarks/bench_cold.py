@@ -35,7 +35,7 @@ from threedeg.database import PlaceDatabase
 from threedeg.io import read_points
 from threedeg.relocalize import Relocalizer
 t1 = time.perf_counter()
-db = PlaceDatabase.load(sys.argv[1])
+db = PlaceDatabase.load(sys.argv[1], defer=True)  # as `threedeg locate` loads it
 t2 = time.perf_counter()
 reloc = Relocalizer(db)
 t3 = time.perf_counter()

@@ -275,7 +275,6 @@ def main(argv=None) -> int:
         out["startups"]["per_scan"] = [
             {"scan": i, "first_answer_s": [round(f, 3) for j, _, f, _ in starts if j == i and f is not None],
              "localized": next((st.get("success") for j, _, _, st in starts if j == i), None),
-             "registrations": next((st.get("attempts") for j, _, _, st in starts if j == i), None),
              "warm_publish_to_status_ms": warm[i] if i < len(warm) else None} for i in range(kinds)]
         out["stream"] = stream(robot, proc, scans, args.messages, args.rate)
         out["stream"]["skipped_malformed"] = sum(s.get("reason") == "malformed" for s in robot.statuses)
