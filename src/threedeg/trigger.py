@@ -178,11 +178,12 @@ def cmd_run(source: Path, db: Path, trigger: str = "junction", out: Path | None 
         rerun = check_recording_output(rerun, inputs=(source, db, out), spawn=rerun_spawn)
     src = open_scan_source(Path(source), lidar_topic=lidar_topic)
     hint = src.lidar_hint
-    database = PlaceDatabase.load(db, lidar=hint)
+    database = PlaceDatabase.load(db, lidar=hint, defer=True)  # read beside the map's preparation
     if config.mode == "junction" and not database.model.has_classifier:
         raise InputError(f"{db}: the database's model ({database.model.variant}) has no classifier; "
                          "use --trigger always")
     reloc = Relocalizer(database, settings)
+    database.wait_checked()  # before the first record: a damaged database must not leave half an output
     trig = EventTrigger(config)
     counts = {"scans": 0, "fired": 0, "failed": 0, "skipped": 0}
 
