@@ -224,3 +224,16 @@ def test_tf_chain_static_and_two_dynamic_edges(tmp_path, drive):
         np.testing.assert_allclose(poses_at(traj, times, "t"), expected, atol=1e-6)
         with pytest.raises(InputError, match=r"frame 'camera' is not in the TF tree \(frames: base_link, lidar"):
             read_poses(b, "/tf", "camera")
+
+
+def test_ring_ids_are_np_uniques():
+    """detect_lidar's ring ids without np.unique's first-call import: the same sorted unique values."""
+    from threedeg.io.lidar_detect import _sorted_unique
+
+    rng = np.random.default_rng(3)
+    for dtype in (np.uint16, np.int32, np.int64, np.float32):
+        for n in (0, 1, 7, 5000):
+            rings = rng.integers(0, 128, n).astype(dtype)
+            assert np.array_equal(_sorted_unique(rings), np.unique(rings))
+    with_nan = np.array([3.0, np.nan, 1.0, np.nan, 3.0])
+    assert np.array_equal(_sorted_unique(with_nan), np.unique(with_nan), equal_nan=True)
