@@ -135,6 +135,43 @@ def test_turned_and_moved_scan_is_located(sim_world):
         assert len(res.candidates) == 10 and res.timing_ms["total"] > 0
 
 
+def test_a_yaw_the_head_misses_is_found_by_the_sweep(sim_world, monkeypatch):
+    """The yaw head wrong by 100° at every place (as on a drifted map): the place seeds cannot converge, and the
+    sweep's turned seeds of the best places (search.sweep_*) still localize the scan within 0.2 m / 2°; without
+    the sweep it is not localized. Its seeds are the place headings' multiples of 30° but those next to a seed the
+    query registered there."""
+    from dataclasses import replace
+
+    from threedeg.config import Settings
+    from threedeg.geometry import wrap_angle, yaw_of
+    from threedeg.relocalize import Relocalizer, Trail
+
+    _, _, db, caster = sim_world
+    rng = np.random.default_rng(5)
+    i = len(db) // 2
+    truth = db.poses[i] @ yaw_pose(0.3)
+    scan = caster.scan(truth, rng).xyz
+    settings = Settings()
+    off = replace(settings, search=replace(settings.search, sweep_attempts=0, reach_m=0.0, wide_pool=0))
+    on = replace(settings, search=replace(settings.search, reach_m=0.0, wide_pool=0))
+    blind, swept = Relocalizer(db, off), Relocalizer(db, on)
+    for reloc in (blind, swept):
+        original = reloc._yaws
+        monkeypatch.setattr(reloc, "_yaws", lambda obs, idx, f=original: (f(obs, idx)[0] + np.radians(100.0), None))
+    assert not blind.locate(scan).success
+    res = swept.locate(scan)
+    assert res.success
+    dt, dr = relative_pose_error(res.pose, truth)
+    assert dt < 0.2 and dr < 2.0, (dt, dr)
+    obs = swept.observe(scan)
+    probe = prepare_scan(obs.points, swept.refine_config).probe(swept.search.prescore_points)
+    seeds = swept.sweep(swept.rank(obs, probe, 10), probe, Trail())
+    assert len(seeds) == 12 * len({h.row for h in seeds}) and {h.rank for h in seeds} <= {0, 1}
+    for h in seeds:  # (a place pose's few degrees of roll and pitch move its yaw a little)
+        k = float(wrap_angle(yaw_of(h.seed) - yaw_of(db.poses[h.row]))) / np.radians(30.0)
+        assert abs(k - round(k)) < 0.05
+
+
 def test_neighbour_consensus_yaw_locates_and_seeds_within_a_few_degrees(sim_world):
     """With the consensus yaw on (search.yaw_consensus_sigma_m), the candidates' yaw before refinement
     at the true place is within 5° of the truth and the scan is located as without it."""

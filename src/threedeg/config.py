@@ -65,6 +65,11 @@ class SearchConfig:
     reach_step_m: float = 1.5  # grid step: within the coarse registration's basin
     reach_places: int = 10  # the best-ranked places whose seeds are moved
     reach_attempts: int = 8  # registrations of moved seeds at most
+    # When nothing verified still: the best places turned in steps, where the yaw head missed by more than the
+    # registration's basin (a drifted map's yaw features), coarse-ordered (coarse_*).
+    sweep_places: int = 2  # the best-ranked places turned
+    sweep_step_deg: float = 30.0  # the turns' step (yaws within half a step of a tried seed are left out)
+    sweep_attempts: int = 6  # registrations of turned seeds at most (0: off)
     # When nothing verified still: the places after the pool in q, to wide_pool, coarse-ordered (coarse_*).
     wide_pool: int = 400  # ≤ candidate_pool: off
     wide_attempts: int = 4  # registrations of their seeds at most

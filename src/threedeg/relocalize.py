@@ -28,7 +28,7 @@ import numpy as np
 from threedeg.config import Settings
 from threedeg.database import PlaceDatabase, floor_height
 from threedeg.errors import InputError
-from threedeg.geometry import pose_to_tum, wrap_angle, yaw_of, yaw_of_rotation, yaw_poses
+from threedeg.geometry import pose_to_tum, wrap_angle, yaw_of, yaw_of_rotation, yaw_pose, yaw_poses
 from threedeg.labels import CLASSES
 from threedeg.model.yaw import (
     consensus_correlation,
@@ -351,6 +351,9 @@ class Relocalizer:
         if not trail.verified and not trail.degenerate_stop and self.search.reach_m > 0:
             # No place's own pose was near enough: the scan may lie off the trajectory.
             self.register_until_confident(obs, scan, self.reach(ranking, probe), trail, self.search.reach_attempts)
+        if not trail.verified and not trail.degenerate_stop and self.search.sweep_attempts > 0:
+            self.register_until_confident(obs, scan, self.coarse_order(scan, self.sweep(ranking, probe, trail)), trail,
+                                          self.search.sweep_attempts, ordered=True)
         if not trail.verified and not trail.degenerate_stop and self.search.wide_pool > self.search.candidate_pool:
             self.register_until_confident(obs, scan, self.widen(obs, scan, probe), trail, self.search.wide_attempts,
                                           ordered=True)
@@ -553,6 +556,39 @@ class Relocalizer:
         priority = scores - cfg.descriptor_weight * (distance - min(h.distance for h in base))
         order = np.lexsort((np.arange(len(seeds)), -np.round(priority, 3)))
         return [Hypothesis(base[parent[j]].row, base[parent[j]].rank, float(distance[j]), seeds[j], float(scores[j]),
+                           float(priority[j])) for j in order]
+
+    def sweep(self, ranking: Ranking, probe: np.ndarray, trail: Trail) -> list[Hypothesis]:
+        """Seeds at other yaws: each of the best-ranked places at its first seed's position, turned to every
+        multiple of search.sweep_step_deg from the place's own heading but those within half a step of a seed this
+        query registered there, pre-scored like the others (the caller coarse-orders them)."""
+        cfg = self.search
+        step = np.radians(cfg.sweep_step_deg)
+        if cfg.sweep_places <= 0 or step <= 0:
+            return []
+        first: dict[int, Hypothesis] = {}
+        for h in ranking.hypotheses:
+            if h.rank < cfg.sweep_places:
+                first.setdefault(h.row, h)
+        seeds, parents = [], []
+        for row, h in first.items():
+            tried = np.array([yaw_of(a.hypothesis.seed) for a in trail.attempts if a.hypothesis.row == row])
+            heading = yaw_of(self.db.poses[row])
+            for k in range(round(2 * np.pi / step)):
+                yaw = heading + k * step
+                if len(tried) and np.min(np.abs(wrap_angle(yaw - tried))) < step / 2:
+                    continue
+                seed = h.seed @ yaw_pose(float(yaw - yaw_of(h.seed)))
+                seeds.append(seed)
+                parents.append(h)
+        if not seeds:
+            return []
+        seeds = np.stack(seeds)
+        scores = self.prepared.near_grid(cfg.prescore_m).share_near(probe, seeds)
+        distance = np.array([h.distance for h in parents])
+        priority = scores - cfg.descriptor_weight * (distance - float(distance.min()))
+        order = np.lexsort((np.arange(len(seeds)), -np.round(priority, 3)))
+        return [Hypothesis(parents[j].row, parents[j].rank, float(distance[j]), seeds[j], float(scores[j]),
                            float(priority[j])) for j in order]
 
     def register(self, obs: Observation, scan, h: Hypothesis, give_up_below: float = 0.0,
