@@ -226,7 +226,8 @@ def test_scan_from_outside_the_map_is_not_localized(sim_world, tmp_path, capsys)
 
     res = Relocalizer(PlaceDatabase.load(root / "db")).locate(scan.xyz, top_k=10)
     cfg = SearchConfig()
-    assert not res.success and 0 < res.attempts <= cfg.max_attempts + cfg.reach_attempts
+    assert not res.success and 0 < res.attempts <= (cfg.max_attempts + cfg.reach_attempts + cfg.sweep_attempts
+                                                    + cfg.wide_attempts)
 
 
 def test_locate_json_matches_the_contract(sim_world, tmp_path, capsys):
