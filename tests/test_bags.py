@@ -228,7 +228,7 @@ def test_tf_chain_static_and_two_dynamic_edges(tmp_path, drive):
 
 def test_ring_ids_are_np_uniques():
     """detect_lidar's ring ids without np.unique's first-call import: the same sorted unique values."""
-    from threedeg.io.lidar_detect import _sorted_unique
+    from threedeg.geometry import sorted_unique as _sorted_unique
 
     rng = np.random.default_rng(3)
     for dtype in (np.uint16, np.int32, np.int64, np.float32):

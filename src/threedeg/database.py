@@ -589,9 +589,9 @@ def _npy_header(head: bytes, fpath: Path) -> tuple[tuple[int, ...], bool, np.dty
 
 
 class DeferredArray:
-    """An array file read in a thread of its own, as ``_read_npy`` would, its checksum and finite values checked
-    there: the header is read at once (shape and dtype are known), the bytes while the caller goes on. Reading
-    and hashing let the GIL go, so the thread runs beside the caller's own work (a k-d tree, imports)."""
+    """An array file read in a thread of its own by ``_read_npy``, its finite values checked there: the header is
+    read at once (shape and dtype are known), the bytes while the caller goes on. Reading and hashing let the GIL
+    go, so the thread runs beside the caller's own work (a k-d tree, imports)."""
 
     def __init__(self, fpath: Path, sha256: str):
         if not fpath.is_file():
@@ -599,8 +599,7 @@ class DeferredArray:
         with open(fpath, "rb") as f:
             head = f.read(65536)
         self.fpath, self._sha256 = fpath, sha256
-        self.shape, self._fortran, self.dtype, self._offset = _npy_header(head, fpath)
-        self._size = self._offset + int(np.prod(self.shape, dtype=np.int64)) * self.dtype.itemsize
+        self.shape, _, self.dtype, _ = _npy_header(head, fpath)
         self._array: np.ndarray | None = None
         self._error: Exception | None = None
         # A daemon: a load that fails on another file must not wait for this one's reading.
@@ -609,17 +608,9 @@ class DeferredArray:
 
     def _read(self) -> None:
         try:
-            arr = np.empty(self.shape, self.dtype, order="F" if self._fortran else "C")
-            with open(self.fpath, "rb") as f:
-                head = f.read(self._offset)
-                got = f.readinto(memoryview(arr.reshape(-1, order="A")).cast("B"))
-                extra = f.read(1)
-            if len(head) != self._offset or got != arr.nbytes or extra:
+            arr = _read_npy(self.fpath, self._sha256)
+            if arr.shape != self.shape or arr.dtype != self.dtype:
                 raise InputError(f"{self.fpath}: changed while it was read")
-            digest = hashlib.sha256(head)
-            digest.update(memoryview(arr.reshape(-1, order="A")).cast("B"))
-            if digest.hexdigest() != self._sha256:
-                raise _checksum_error(self.fpath)
             if not _all_finite(arr):
                 raise InputError(f"{self.fpath}: NaN or infinite values")
             self._array = arr

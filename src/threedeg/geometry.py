@@ -148,6 +148,15 @@ def yaw_of_rotation(R: np.ndarray) -> np.ndarray:
     return np.arctan2(R[..., 1, 0], R[..., 0, 0])
 
 
+def sorted_unique(values: np.ndarray) -> np.ndarray:
+    """np.unique of a 1-D array (sorted, each value once): numpy 2's first call of np.unique imports numpy.ma,
+    ~20 ms of a cold process's first query."""
+    v = np.sort(np.ravel(values))
+    if v.dtype.kind == "f" and len(v) and np.isnan(v[-1]):  # NaNs sort last; np.unique makes them one
+        return np.unique(v)
+    return v[np.concatenate(([True], v[1:] != v[:-1]))] if len(v) else v
+
+
 def wrap_angle(a):
     """Wrap radians into [-π, π)."""
     return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi

@@ -28,7 +28,7 @@ import numpy as np
 from threedeg.config import Settings
 from threedeg.database import PlaceDatabase, floor_height
 from threedeg.errors import InputError
-from threedeg.geometry import pose_to_tum, wrap_angle, yaw_of, yaw_of_rotation, yaw_pose, yaw_poses
+from threedeg.geometry import pose_to_tum, sorted_unique, wrap_angle, yaw_of, yaw_of_rotation, yaw_pose, yaw_poses
 from threedeg.labels import CLASSES
 from threedeg.model.yaw import (
     consensus_correlation,
@@ -449,8 +449,7 @@ class Relocalizer:
 
     def _place_spectra(self, idx) -> np.ndarray:
         idx = np.asarray(idx, dtype=np.int64)
-        # Sorted and once each, as np.unique gives them (whose first call imports numpy.ma: ~20 ms).
-        missing = np.flatnonzero(np.bincount(idx[~self._have_spectra[idx]], minlength=len(self._have_spectra)))
+        missing = sorted_unique(idx[~self._have_spectra[idx]])
         if len(missing):
             self._w_spectra[missing] = spectra(self.db.w[missing])
             self._have_spectra[missing] = True

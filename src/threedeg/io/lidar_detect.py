@@ -17,6 +17,7 @@ from dataclasses import replace
 import numpy as np
 
 from threedeg.errors import InputError
+from threedeg.geometry import sorted_unique
 from threedeg.io.pointcloud import PointCloud
 from threedeg.lidar import PRESETS, LidarModel
 
@@ -131,7 +132,7 @@ def detect_lidar(clouds: list[PointCloud] | PointCloud, name: str = "detected") 
     all_r = np.concatenate([r for _, _, r, _ in per_scan])
     if all(ring is not None for *_, ring in per_scan):
         rings = np.concatenate([ring for *_, ring in per_scan])
-        ids = _sorted_unique(rings)
+        ids = sorted_unique(rings)
         elev = np.array([np.median(all_pitch[rings == k]) for k in ids])
         rank = np.empty(len(ids), dtype=np.int64)
         rank[np.argsort(elev, kind="stable")] = np.arange(len(ids))  # ring id → beam, bottom to top
@@ -166,14 +167,6 @@ def detect_lidar(clouds: list[PointCloud] | PointCloud, name: str = "detected") 
     return LidarModel(f"{name}-{len(elev)}", len(elev), round(fov_down, 3), round(fov_up, 3), columns,
                       max(0.0, min(rmin, rmax - 1.0)), max(rmax, 1.0),
                       tuple(round(float(e), 3) for e in elev) if len(elev) > 1 else ())
-
-
-def _sorted_unique(values: np.ndarray) -> np.ndarray:
-    """np.unique of a 1-D array: numpy 2's first call of it imports numpy.ma (~20 ms of a cold locate)."""
-    v = np.sort(np.ravel(values))
-    if v.dtype.kind == "f" and len(v) and np.isnan(v[-1]):  # NaNs sort last; np.unique makes them one
-        return np.unique(v)
-    return v[np.concatenate(([True], v[1:] != v[:-1]))] if len(v) else v
 
 
 def detect_lidar_or_none(clouds: list[PointCloud]) -> LidarModel | None:
